@@ -641,3 +641,60 @@ def test_generated_descriptions_follow_the_layout(batch):
     assert not ((body == v.unk_id) & before_eos).any()  # closed synthetic vocabulary
     lp = torch.log_softmax(out.token_logits, -1)
     assert torch.isfinite(lp).all()
+
+
+# ----------------------------------------------------------------------------- the generator
+def test_autoregressive_generator_reads_what_it_said(batch):
+    """Free-running greedy decoding and the teacher-forced logits agree when the reference
+    is the greedy sentence itself (the generator reads its previous token either way)."""
+    m = tiny_model("ours")
+    assert m.config.sentence_feedback and m.sentence.token_in is not None
+    with torch.no_grad():
+        gr = m(batch, 2, generator=gen(), greedy=True)
+        ids = gr.token_ids[:, :, 0]  # [B, A, M], <pad> after <eos> and in padded slots
+        raw = gr.token_logits.argmax(-1)[:, :, 0]  # the generator's own sequence
+        tf = m(batch, 2, generator=gen(), greedy=True, reference_tokens=raw)
+    am = batch.agent_mask.bool()
+    assert torch.allclose(tf.token_logits[am], gr.token_logits[am], atol=1e-5)
+    # a different reference changes the later slots' logits: the feedback is read
+    other = torch.full_like(raw, VOCAB.stoi["Stop"])
+    other[..., 0] = VOCAB.bos_id
+    with torch.no_grad():
+        tf2 = m(batch, 2, generator=gen(), greedy=True, reference_tokens=other)
+    assert not torch.allclose(tf2.token_logits[am][..., 2:, :], gr.token_logits[am][..., 2:, :])
+    assert torch.equal(ids[am][:, 0], torch.full_like(ids[am][:, 0], VOCAB.bos_id))
+
+
+def test_paper_generator_without_feedback(batch):
+    m = tiny_model("ours", sentence_feedback=False).train()
+    assert m.sentence.token_in is None
+    out = m(batch, 3, generator=gen())
+    assert out.token_ids.shape[:3] == (*batch.agent_mask.shape, 3)
+    # without feedback the logits do not depend on the reference
+    with torch.no_grad():
+        m.eval()
+        a = m(batch, 2, generator=gen(), greedy=True).token_logits
+        b = m(batch, 2, generator=gen(), greedy=True,
+              reference_tokens=torch.zeros(*batch.agent_mask.shape, 10, dtype=torch.long)
+              ).token_logits
+    assert torch.equal(a, b)
+
+
+def test_feedback_gradient_crosses_the_fed_back_sample(batch):
+    m = tiny_model("ours", caption_weight=0.0, gan_weight=0.0).train()
+    m.compute_losses(batch, 3, generator=gen()).total.backward()
+    g = m.sentence.token_in.weight.grad  # reached only through the straight-through one-hots
+    assert g is not None and float(g.abs().sum()) > 0
+
+
+def test_description_dropout_feeds_the_empty_description(batch):
+    m = tiny_model("ours", description_dropout=1.0).train()
+    lo = m.compute_losses(batch, 2, generator=gen())
+    am = batch.agent_mask.bool()
+    assert bool((lo.output.token_ids[am] == VOCAB.pad_id).all())
+    assert torch.isfinite(lo.total)
+    m = tiny_model("ours", description_dropout=0.0).train()
+    lo = m.compute_losses(batch, 2, generator=gen())
+    assert bool((lo.output.token_ids[am] != VOCAB.pad_id).any())
+    with pytest.raises(ValueError, match="description_dropout"):
+        tiny_config("ours", teacher_forcing=0.5, description_dropout=0.6)

@@ -34,7 +34,7 @@ from .baselines import DECODERS, VARIANTS, AgentMHAContext, NoContext, variant_n
 from .decoder import LanguageContext, TokenEmbedding, TrajectoryDecoder
 from .discriminator import TrajectoryDiscriminator
 from .encoder import SceneEncoder, agent_to_focal, to_local
-from .sentence import SentenceGenerator, gumbel_sample
+from .sentence import SentenceGenerator
 from .sentence import description_mask as readable_tokens
 
 
@@ -47,11 +47,17 @@ class NlcapConfig(PretrainedConfig):
     baseline 6 heads x 10 dims. ``pretrained_embedding_dim`` > 0 gives a (frozen) table of
     that width (e.g. GloVe 50-d) followed by a linear map to ``embed_dim``.
     ``straight_through=False`` reproduces the official code (no gradient across the
-    sampled tokens). ``teacher_forcing`` is the probability, per described agent and
+    sampled tokens). ``sentence_feedback`` makes the sentence generator autoregressive (ours;
+    False: the official code's same input at every slot, see
+    :mod:`nlcap.model.sentence`). ``teacher_forcing`` is the probability, per described agent and
     training batch, that the decoder reads the reference description instead of a sample
     (0 as in the paper; but where the past cannot tell e.g. a left from a right turn,
     nothing else ties TurnLeft to the left rather than to the right, so a trainer should
-    keep some: see tests/test_model.py).
+    keep some: see tests/test_model.py). ``description_dropout`` is the probability, per agent
+    and training batch, that the decoder reads the empty (all-``<pad>``) description: the
+    empty description then means "no words known" and its samples cover every future the
+    words could pick (0 in the paper, where the decoder never reads an empty description, so
+    information gain compares against an input it never saw).
 
     Choices the paper leaves open (ours): decoder hidden 32, noise 8 per agent and sample;
     each agent sees its ``lanes_per_agent`` nearest lanes (VectorNet subgraph in its own
@@ -105,9 +111,11 @@ class NlcapConfig(PretrainedConfig):
         freeze_pretrained_embedding: bool = True,
         # sampling and training
         straight_through: bool = True,
+        sentence_feedback: bool = True,
         gumbel_temperature: float = 1.0,
         n_samples: int = 6,
         teacher_forcing: float = 0.0,
+        description_dropout: float = 0.0,
         ade_weight: float = 1.0,
         caption_weight: float = 1.0,
         gan_weight: float = 1.0,
@@ -139,9 +147,11 @@ class NlcapConfig(PretrainedConfig):
         self.pretrained_embedding_dim = int(pretrained_embedding_dim)
         self.freeze_pretrained_embedding = bool(freeze_pretrained_embedding)
         self.straight_through = bool(straight_through)
+        self.sentence_feedback = bool(sentence_feedback)
         self.gumbel_temperature = float(gumbel_temperature)
         self.n_samples = int(n_samples)
         self.teacher_forcing = float(teacher_forcing)
+        self.description_dropout = float(description_dropout)
         self.ade_weight, self.caption_weight = float(ade_weight), float(caption_weight)
         self.gan_weight = float(gan_weight)
         super().__init__(**kwargs)
@@ -176,6 +186,9 @@ class NlcapConfig(PretrainedConfig):
             raise ValueError(f"dropout must be in [0, 1), got {self.dropout}")
         if not 0.0 <= self.teacher_forcing <= 1.0:
             raise ValueError(f"teacher_forcing must be in [0, 1], got {self.teacher_forcing}")
+        if not 0.0 <= self.description_dropout <= 1.0 - self.teacher_forcing:
+            raise ValueError(f"description_dropout must be in [0, 1 - teacher_forcing], got "
+                             f"{self.description_dropout}")
         if self.gumbel_temperature <= 0:
             raise ValueError(f"gumbel_temperature must be positive, got {self.gumbel_temperature}")
 
@@ -335,7 +348,8 @@ class NlcapModel(PreTrainedModel):
             forbid = (Vocabulary.unk_id,) if c.vocab_kind == "synthetic" else ()
             self.sentence = SentenceGenerator(c.agent_out, c.sentence_hidden, c.noise_dim,
                                               c.vocab_size, c.max_tokens, c.dropout,
-                                              bos_id=c.bos_id, pad_id=c.pad_id, forbid=forbid)
+                                              bos_id=c.bos_id, pad_id=c.pad_id, forbid=forbid,
+                                              feedback=c.sentence_feedback)
             self.token_embedding = TokenEmbedding(c.vocab_size, c.embed_dim, c.pad_id,
                                                   c.pretrained_embedding_dim,
                                                   c.freeze_pretrained_embedding)
@@ -472,8 +486,8 @@ class NlcapModel(PreTrainedModel):
     def forward(self, batch, n_samples: int | None = None, *,
                 descriptions: torch.Tensor | None = None,
                 description_mask: torch.Tensor | None = None,
-                generator: torch.Generator | None = None, greedy: bool = False
-                ) -> PredictorOutput:
+                generator: torch.Generator | None = None, greedy: bool = False,
+                reference_tokens: torch.Tensor | None = None) -> PredictorOutput:
         """Predict ``n_samples`` joint futures for every scene of ``batch``.
 
         ``descriptions [B, A, M']``: token ids the decoder conditions on instead of sampling
@@ -481,7 +495,9 @@ class NlcapModel(PreTrainedModel):
         True (default: all). An all-``<pad>`` row conditions on the empty description.
         ``generator`` makes the noise reproducible; ``greedy`` takes the most likely sentence
         (argmax with no Gumbel noise, the generator's noise input at its mean of zero) instead
-        of sampling one.
+        of sampling one. ``reference_tokens [B, A, M']``: the reference descriptions; with an
+        autoregressive generator, ``token_logits`` are then its teacher-forced logits (each
+        slot reads the reference's previous token), as the caption loss needs.
         """
         c = self.config
         n = int(n_samples or c.n_samples)
@@ -507,11 +523,16 @@ class NlcapModel(PreTrainedModel):
             # greedy: the most likely sentence, at the noise's mean (shared by all samples;
             # the decoder still draws its own noise per sample)
             zs = torch.zeros_like(z) if greedy else z
-            logits = self.sentence(h0.reshape(-1, h0.shape[-1]), zs.reshape(-1, c.noise_dim))
+            h0f, zf = h0.reshape(-1, h0.shape[-1]), zs.reshape(-1, c.noise_dim)
+            logits, ids, onehot = self.sentence.sample(
+                h0f, zf, self.gumbel_temperature, hard_grad=c.straight_through,
+                generator=generator, greedy=greedy)
+            if reference_tokens is not None and c.sentence_feedback:
+                ref = self._fixed_tokens(reference_tokens, b, a).unsqueeze(1).expand(b, n, a, m)
+                logits = self.sentence(h0f, zf, reference=ref.reshape(-1, m))
             logits = logits.reshape(b, n, a, m, c.vocab_size)
-            ids, onehot = gumbel_sample(logits, self.gumbel_temperature,
-                                        hard_grad=c.straight_through, generator=generator,
-                                        greedy=greedy)
+            ids = ids.reshape(b, n, a, m)
+            onehot = None if onehot is None else onehot.reshape(b, n, a, m, c.vocab_size)
             emb = self.token_embedding(ids=ids) if onehot is None else \
                 self.token_embedding(onehot=onehot)
             if descriptions is not None:
@@ -593,12 +614,23 @@ class NlcapModel(PreTrainedModel):
         n = int(n_samples or c.n_samples)
         desc = dmask = None
         tokens = getattr(batch, "tokens", None)
-        if c.uses_language and tokens is not None and self.training and c.teacher_forcing > 0:
+        if c.uses_language and self.training and (c.teacher_forcing > 0 and tokens is not None
+                                                  or c.description_dropout > 0):
             b, a = batch.agent_mask.shape
-            draw = torch.rand((b, a), generator=generator, device=batch.agent_mask.device)
-            dmask = batch.has_tokens.bool() & (draw < c.teacher_forcing)
-            desc = tokens
-        out = self(batch, n, descriptions=desc, description_mask=dmask, generator=generator)
+            dev = batch.agent_mask.device
+            draw = torch.rand((b, a), generator=generator, device=dev)
+            tf = draw < c.teacher_forcing
+            if tokens is not None:
+                tf = tf & batch.has_tokens.bool()
+                desc = torch.where(tf.unsqueeze(-1), torch.as_tensor(tokens, device=dev),
+                                   torch.full_like(torch.as_tensor(tokens, device=dev), c.pad_id))
+            else:
+                desc = torch.full((b, a, c.max_tokens), c.pad_id, dtype=torch.long, device=dev)
+            drop = (draw >= c.teacher_forcing) & (draw < c.teacher_forcing + c.description_dropout)
+            dmask = tf | drop
+        lang_ref = tokens if c.uses_language and tokens is not None else None
+        out = self(batch, n, descriptions=desc, description_mask=dmask, generator=generator,
+                   reference_tokens=lang_ref)
         ade = L.min_ade_joint(out.trajectories, batch.future, batch.future_valid, batch.agent_mask)
         zero = ade * 0.0
         cap = zero

@@ -1,16 +1,24 @@
 """The sentence generator and Gumbel-softmax sampling of descriptions.
 
-The generator follows the paper's official code: the agent's encoder state ``h0``, embedded,
-is concatenated with a Gaussian noise vector (the *same* noise that the trajectory decoder
-gets for that sample: joint sampling) and fed as the same input at each of the M steps of
-an LSTM; each step's output gives the logits of one token (sampled tokens are not fed back).
+The generator embeds the agent's encoder state ``h0`` and concatenates it with a Gaussian
+noise vector (the *same* noise that the trajectory decoder gets for that sample: joint
+sampling). Two settings:
+
+- ``feedback=True`` (our default): an autoregressive LSTM. Each step also reads the previous
+  token (the sampled one while sampling, the reference one under teacher forcing for the
+  caption loss), so the generator knows what it has said and where the sentence ends.
+- ``feedback=False``: the paper's official code. The same input feeds each of the M steps
+  and sampled tokens are not fed back. With the paper's hidden size of 4 this generator has
+  to count slots in four numbers; on the embedded default it does not learn where
+  ``<eos>`` goes and its most likely sentence repeats one word (README, "Departures").
 
 Sampling uses Gumbel-softmax with the straight-through estimator: the forward value is
 the hard one-hot of ``argmax(logits + g)``, the gradient that of
 ``softmax((logits + g) / tau)``. The decoder embeds the one-hot as
 ``onehot @ embedding.weight`` (see :class:`nlcap.model.decoder.TokenEmbedding`) so the
-gradient of the trajectory loss reaches the generator. ``straight_through=False`` reproduces
-the official code, where the sample becomes an index and no gradient crosses it.
+gradient of the trajectory loss reaches the generator; with feedback the generator embeds
+its own previous one-hot the same way. ``straight_through=False`` reproduces the official
+code, where the sample becomes an index and no gradient crosses it.
 """
 
 from __future__ import annotations
@@ -73,7 +81,7 @@ def clean_ids(ids: torch.Tensor, pad_id: int, eos_id: int) -> torch.Tensor:
 
 
 class SentenceGenerator(nn.Module):
-    """``h0 [R, D]`` and noise ``z [R, Z]`` -> token logits ``[R, M, V]``.
+    """``h0 [R, D]`` and noise ``z [R, Z]`` -> token logits ``[R, M, V]`` and a sample.
 
     The layout of a description is fixed (``<bos>``, words, ``<eos>``, ``<pad>``...), so the
     logits obey it: slot 0 is always ``<bos>``, and later slots never hold ``<bos>``,
@@ -85,11 +93,15 @@ class SentenceGenerator(nn.Module):
 
     def __init__(self, in_dim: int, hidden: int, noise_dim: int, vocab_size: int,
                  max_tokens: int, dropout: float = 0.0, bos_id: int | None = None,
-                 pad_id: int = 0, forbid: tuple[int, ...] = ()):
+                 pad_id: int = 0, forbid: tuple[int, ...] = (), feedback: bool = True):
         super().__init__()
         self.max_tokens = max_tokens
+        self.vocab_size = vocab_size
+        self.feedback = bool(feedback)
         self.embed_in = nn.Linear(in_dim, hidden)
-        self.lstm = nn.LSTM(hidden + noise_dim, hidden, batch_first=True)
+        self.token_in = nn.Embedding(vocab_size, hidden) if self.feedback else None
+        self.lstm = nn.LSTM(hidden * (2 if self.feedback else 1) + noise_dim, hidden,
+                            batch_first=True)
         self.drop = nn.Dropout(dropout)
         self.out = nn.Linear(hidden, vocab_size)
         mask = torch.zeros(max_tokens, vocab_size)
@@ -99,11 +111,53 @@ class SentenceGenerator(nn.Module):
             mask[1:, [bos_id, pad_id, *forbid]] = -LOGIT_CLAMP
         self.register_buffer("layout_mask", mask)  # saved: from_pretrained rebuilds on meta
 
-    def forward(self, h0: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
+    def _constrain(self, logits: torch.Tensor, slots: slice | int) -> torch.Tensor:
+        lm = self.layout_mask[slots]
+        return logits * (lm == 0).to(logits.dtype) + lm
+
+    def forward(self, h0: torch.Tensor, z: torch.Tensor,
+                reference: torch.Tensor | None = None) -> torch.Tensor:
+        """Logits ``[R, M, V]``. With feedback, ``reference [R, M]`` (token ids) is read as
+        the previous token at each step (teacher forcing: the caption loss's logits); it is
+        required then, since free-running logits depend on the sample (use :meth:`sample`)."""
         x = torch.cat([self.embed_in(h0), z], dim=-1)
         x = x.unsqueeze(1).expand(x.shape[0], self.max_tokens, x.shape[-1])
+        if self.feedback:
+            if reference is None:
+                raise ValueError("a feedback generator's logits need the reference tokens "
+                                 "(teacher forcing); sample() gives free-running ones")
+            prev = self.token_in(reference[:, :-1])
+            prev = torch.cat([torch.zeros_like(prev[:, :1]), prev], dim=1)
+            x = torch.cat([x, prev], dim=-1)
         out, _ = self.lstm(x.contiguous())
-        logits = self.out(self.drop(out))
-        # slot 0: exactly <bos>; later slots: the layout's allowed ids
-        keep = (self.layout_mask == 0).to(logits.dtype)
-        return logits * keep + self.layout_mask
+        return self._constrain(self.out(self.drop(out)), slice(None))
+
+    def sample(self, h0: torch.Tensor, z: torch.Tensor, tau: float = 1.0, *,
+               hard_grad: bool = True, generator: torch.Generator | None = None,
+               greedy: bool = False
+               ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
+        """Free-running sample: ``(logits [R, M, V], ids [R, M], onehot [R, M, V] or None)``
+        (see :func:`gumbel_sample`; with feedback each step reads the previous sample,
+        through its straight-through one-hot when there is one)."""
+        if not self.feedback:
+            logits = self(h0, z)
+            ids, onehot = gumbel_sample(logits, tau, hard_grad=hard_grad, generator=generator,
+                                        greedy=greedy)
+            return logits, ids, onehot
+        x = torch.cat([self.embed_in(h0), z], dim=-1)
+        r = x.shape[0]
+        hid = self.out.in_features
+        state = (x.new_zeros(1, r, hid), x.new_zeros(1, r, hid))
+        prev = x.new_zeros(r, hid)
+        all_logits, all_ids, all_hot = [], [], []
+        for t in range(self.max_tokens):
+            o, state = self.lstm(torch.cat([x, prev], dim=-1).unsqueeze(1), state)
+            lg = self._constrain(self.out(self.drop(o[:, 0])), t)
+            ids, hot = gumbel_sample(lg, tau, hard_grad=hard_grad, generator=generator,
+                                     greedy=greedy)
+            prev = self.token_in(ids) if hot is None else hot @ self.token_in.weight
+            all_logits.append(lg)
+            all_ids.append(ids)
+            all_hot.append(hot)
+        onehot = None if all_hot[0] is None else torch.stack(all_hot, dim=1)
+        return torch.stack(all_logits, dim=1), torch.stack(all_ids, dim=1), onehot
