@@ -5,7 +5,12 @@ agents (focal first, up to 4) that are valid at t = 0; horizons 1 s and 3 s (ste
 ``round(1 / dt) - 1`` and ``round(3 / dt) - 1`` of the future, clipped to its length);
 ``independent`` minima by default, ``argoverse`` reported beside it. Entropy is conditional on
 the most likely (argmax) description for language models; information gain is the entropy
-with an all-``<pad>`` description minus that, in bits. See :mod:`nlcap.metrics`.
+with an all-``<pad>`` description minus that, in bits. Token recall (multiset, micro-averaged
+over agents with a reference): ``token_recall`` of the most likely sentence, and
+``token_recall@N`` of the best of the N sampled sentences per agent (the min-of-N convention
+applied to words), each beside its precision (``token_precision``; over all N samples,
+``token_precision_sampled``), since recall alone rewards long sentences. The labeller's own
+ceiling on these is measured by ``bench/recall_ceiling.py``. See :mod:`nlcap.metrics`.
 """
 
 from __future__ import annotations
@@ -68,6 +73,7 @@ def evaluate(ds: SceneDataset, model=None, *, split: str = "test", seed: int = 0
                                             "ade3a", "fde3a", "ent", "ent_paper", "ent_pad",
                                             "nll")}
     gen_words: list[list[str]] = []
+    gen_samples: list[list[list[str]]] = []
     ref_words: list[list[str]] = []
     ref_all: list[list[list[str]]] = []
     ref_for_agent: list[list[str]] = []
@@ -77,11 +83,13 @@ def evaluate(ds: SceneDataset, model=None, *, split: str = "test", seed: int = 0
         am = b.agent_mask.numpy()
         fut = b.future.numpy()
         fv = b.future_valid.numpy() & am[..., None]
+        out = None
         if model is None:
             pred = constant_velocity(b)
         else:
             out = model(b, n_samples, generator=g)
             pred = out.trajectories.numpy()
+        sampled_ids = out.token_ids.numpy() if out is not None and lang else None
         for hname, h, tag in (("1s", hz["1s"], "1"), ("3s", hz["3s"], "3")):
             for conv, c in (("independent", "i"), ("argoverse", "a")):
                 ade, fde = M.min_ade_fde(pred, fut, fv, h, conv)
@@ -113,6 +121,8 @@ def evaluate(ds: SceneDataset, model=None, *, split: str = "test", seed: int = 0
                     ref_for_agent.append(rr[0] if rr else [])
                     if rr and greedy_ids is not None:
                         gen_words.append(model.vocab.decode(greedy_ids[r, a].tolist()))
+                        gen_samples.append([model.vocab.decode(sampled_ids[r, a, j].tolist())
+                                            for j in range(sampled_ids.shape[2])])
                         ref_words.append(rr[0])
                         ref_all.append(rr)
     cat = {k: (np.concatenate(v) if v else np.zeros(0)) for k, v in per.items()}
@@ -137,6 +147,13 @@ def evaluate(ds: SceneDataset, model=None, *, split: str = "test", seed: int = 0
     if lang and ref_words:
         res["token_recall"], res["token_recall_tokens"] = M.token_recall(gen_words, ref_words)
         res["token_recall_mode"] = "multiset"
+        res["token_precision"] = M.token_precision(gen_words, ref_words)[0]
+        res[f"token_recall@{n_samples}"] = M.token_recall_best_of(gen_samples, ref_words)[0]
+        flat = [smp for smps in gen_samples for smp in smps]
+        refs_n = [r for r, smps in zip(ref_words, gen_samples) for _ in smps]
+        res["token_precision_sampled"] = M.token_precision(flat, refs_n)[0]
+        res["sampled_tokens_per_sentence"] = float(np.mean([len(x) for x in flat])) if flat \
+            else float("nan")
         if model.config.vocab_kind == "natural":
             b = M.corpus_bleu([" ".join(w) for w in gen_words],
                               [[" ".join(r) for r in rs] for rs in ref_all])
@@ -164,7 +181,7 @@ def evaluate_run(run: str, ds: SceneDataset, **kw: Any) -> dict[str, Any]:
 
 def format_table(rows: Sequence[dict[str, Any]]) -> str:
     cols = ["model", "minADE@1s", "minFDE@1s", "minADE@3s", "minFDE@3s", "entropy",
-            "info_gain_bits", "token_recall"]
+            "info_gain_bits", "token_recall", "token_recall@6"]
     lines = [" | ".join(f"{c:>14s}" for c in cols)]
     for r in rows:
         vals = []

@@ -118,6 +118,47 @@ def token_recall(pred: Sequence[Sequence[str]], ref: Sequence[Sequence[str]],
     return (hit / total if total else float("nan")), total
 
 
+def token_precision(pred: Sequence[Sequence[str]], ref: Sequence[Sequence[str]]
+                    ) -> tuple[float, int]:
+    """Micro-averaged multiset precision: the share of predicted tokens that the reference
+    holds (over agents with a non-empty reference); returns (precision, n_pred_tokens).
+
+    Recall alone rewards saying everything: a generator that lists every word recalls them
+    all. Report this beside it.
+    """
+    if len(pred) != len(ref):
+        raise ValueError(f"{len(pred)} predictions for {len(ref)} references")
+    hit = total = 0
+    for p, r in zip(pred, ref):
+        if not r:
+            continue
+        cp, cr = Counter(p), Counter(r)
+        hit += sum(min(n, cr[w]) for w, n in cp.items())
+        total += sum(cp.values())
+    return (hit / total if total else float("nan")), total
+
+
+def token_recall_best_of(preds: Sequence[Sequence[Sequence[str]]], ref: Sequence[Sequence[str]],
+                         mode: str = "multiset") -> tuple[float, int]:
+    """Best-of-N token recall: for each agent, the sample whose description recalls the most
+    reference tokens (the min-of-N convention of minADE applied to words), micro-averaged.
+
+    ``preds[i]`` holds agent i's N sampled descriptions. With N = 1 this is
+    :func:`token_recall`. Returns (recall, n_ref_tokens).
+    """
+    if len(preds) != len(ref):
+        raise ValueError(f"{len(preds)} predictions for {len(ref)} references")
+    hit = total = 0
+    for samples, r in zip(preds, ref):
+        if not samples:
+            raise ValueError("an agent with no sampled description")
+        best = max(token_recall([p], [r], mode)[0] if r else 0.0 for p in samples)
+        n = len(set(r)) if mode == "set" else len(r)
+        hit += round(best * n)
+        total += n
+    return (hit / total if total else float("nan")), total
+
+
 #: Words left out of content-word recall (function words of caption English).
 STOPWORDS = frozenset("""a an the of to in on at by for with from and or but is are was were be been
 being it its this that these those as into onto than then there here while when because so

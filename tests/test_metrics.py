@@ -62,6 +62,27 @@ def test_masking_and_bad_input():
     assert M.nanmean_count(np.array([1.0, np.nan, 3.0])) == (2.0, 2)
 
 
+def test_token_precision_penalises_saying_everything():
+    ref = [["MoveFast"], ["Stop", "LaneKeep"], []]
+    pred = [["MoveFast", "LaneKeep", "Stop", "TurnLeft"], ["Stop"], ["Stop"]]
+    # 1 of 4 + 1 of 1; the agent without a reference is not scored
+    assert M.token_precision(pred, ref) == (2 / 5, 5)
+    assert M.token_recall(pred, ref)[0] == 2 / 3
+    assert np.isnan(M.token_precision([[]], [["Stop"]])[0])
+
+
+def test_token_recall_best_of_n():
+    ref = [["MoveFast", "LaneKeep"], ["Stop"]]
+    preds = [[["MoveFast"], ["LaneKeep", "MoveFast"], ["Stop"]],  # second sample: 2 of 2
+             [["MoveSlow"], ["MoveSlow"], ["MoveSlow"]]]  # none: 0 of 1
+    assert M.token_recall_best_of(preds, ref) == (2 / 3, 3)
+    # N = 1 is the plain recall
+    one = [[p[0]] for p in preds]
+    assert M.token_recall_best_of(one, ref) == M.token_recall([p[0] for p in preds], ref)
+    with pytest.raises(ValueError, match="predictions for"):
+        M.token_recall_best_of(preds[:1], ref)
+
+
 def test_token_recall_multiset_and_set():
     pred = [["TurnLeft", "Stop"], ["Follow", "Agent#2", "Follow"]]
     ref = [["TurnLeft", "TurnLeft"], ["Follow", "Agent#2", "Follow"]]
