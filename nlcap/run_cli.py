@@ -61,6 +61,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--epochs", type=int, default=10)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--quick", action="store_true", help="2 epochs, at most 400 training scenes")
+    p.add_argument("--config", help="YAML file with TrainConfig settings for every row")
+    p.add_argument("--jobs", type=int, default=1,
+                   help="rows trained at once, each in its own process with --threads threads "
+                        "(default 1)")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_table)
 
@@ -125,25 +129,70 @@ def _pretty(res: dict) -> str:
                      for k, v in res.items() if k != "per_token_minFDE@3s")
 
 
-def cmd_table(a: argparse.Namespace) -> int:
-    from .evaluate import evaluate, evaluate_run, format_table
+#: relative training cost of the table's rows (order of submission with --jobs)
+_ROW_COST = {"ours": 5, "ours_no_agent_attention": 4, "ours_no_attention": 3, "mha": 2, "lstm": 1}
+
+
+def _table_row(name: str, cfg_dict: dict, data: str, seed: int, threads: int | None) -> dict:
+    """Train (or resume) one row of the table and evaluate it (runs in a worker process)."""
+    from .cli import _set_threads
+    from .evaluate import evaluate_run
     from .train import TrainConfig, train
+
+    _set_threads(threads)
+    _quiet_transformers()
+    cfg = TrainConfig(**cfg_dict)
+    out = Path(cfg.out)
+    train(cfg, resume=out.exists())
+    return evaluate_run(str(out), open_dataset(data), seed=seed)
+
+
+def cmd_table(a: argparse.Namespace) -> int:
+    import dataclasses
+
+    from .evaluate import evaluate, format_table
+    from .train import TrainConfig
 
     _quiet_transformers()
     ds = open_dataset(a.data)
+    if a.jobs < 1:
+        raise UsageError(f"--jobs must be positive, got {a.jobs}")
     epochs = 2 if a.quick else a.epochs
     cap = 400 if a.quick else None
-    rows = [evaluate(ds, None, seed=a.seed)]
+    cfgs = {}
     for name, over in TABLE_ROWS:
-        out = Path(a.out) / name
-        cfg = TrainConfig(data=a.data, out=str(out), epochs=epochs, seed=a.seed,
-                          max_train_scenes=cap, progress=False, **over)
-        print(f"training {name} ({epochs} epochs) -> {out}", file=sys.stderr)
+        kw = dict(data=a.data, out=str(Path(a.out) / name), epochs=epochs, seed=a.seed,
+                  max_train_scenes=cap, progress=False, **over)
         try:
-            train(cfg, resume=out.exists())
-            rows.append(evaluate_run(str(out), ds, seed=a.seed))
-        except (ValueError, FileExistsError, FileNotFoundError) as e:
-            raise CommandError(f"{name}: {e}") from None
+            cfg = TrainConfig.from_yaml(a.config, **kw) if a.config else TrainConfig(**kw)
+            cfg.validate()
+        except ValueError as e:
+            raise UsageError(str(e)) from None
+        cfgs[name] = dataclasses.asdict(cfg)
+    threads = getattr(a, "threads", None)
+    rows = [evaluate(ds, None, seed=a.seed)]
+    results: dict[str, dict] = {}
+    try:
+        if a.jobs == 1:
+            for name, cd in cfgs.items():
+                print(f"training {name} ({epochs} epochs) -> {cd['out']}", file=sys.stderr)
+                results[name] = _table_row(name, cd, a.data, a.seed, threads)
+        else:
+            import multiprocessing as mp
+            from concurrent.futures import ProcessPoolExecutor
+
+            print(f"training {len(cfgs)} rows ({epochs} epochs), {a.jobs} at once -> {a.out}",
+                  file=sys.stderr)
+            with ProcessPoolExecutor(a.jobs, mp_context=mp.get_context("spawn")) as ex:
+                # the language rows cost most: start them first
+                futs = {name: ex.submit(_table_row, name, cfgs[name], a.data, a.seed, threads)
+                        for name in sorted(cfgs, key=lambda k: -_ROW_COST[k])}
+                for name, f in futs.items():
+                    results[name] = f.result()
+                    print(f"done {name}", file=sys.stderr)
+    except (ValueError, FileExistsError, FileNotFoundError) as e:
+        raise CommandError(f"table: {e}") from None
+    rows += [results[name] for name, _ in TABLE_ROWS]
     if a.json:
         print(json.dumps({"rows": rows, "convention": "independent", "n_samples": 6},
                          indent=1))

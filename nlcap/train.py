@@ -61,6 +61,9 @@ class TrainConfig:
     # mirror each other (TurnLeft / TurnRight) can be learned swapped, since both mappings
     # give the same min-of-N loss (see tests/test_model.py). 0.25 learned the right one.
     teacher_forcing: float = 0.25
+    # Probability that an agent's decoder reads the empty description (per batch): the empty
+    # description learns to mean "no words", which information gain compares against.
+    description_dropout: float = 0.1
     rebalance: bool = True
     max_train_scenes: int | None = None
     # which scenes of ``data`` train: "train" = the hash split's train part (split_of);
@@ -68,6 +71,8 @@ class TrainConfig:
     train_split: str = "train"
     val_data: str | None = None  # a separate validation dataset (all its scenes)
     device: str = "cpu"
+    # model settings over the paper's defaults (any NlcapConfig field, e.g. sentence_hidden)
+    model: dict = dataclasses.field(default_factory=dict)
     log_every: int = 20
     progress: bool = True
 
@@ -94,6 +99,15 @@ class TrainConfig:
                 raise ValueError(f"{k} must be positive, got {getattr(self, k)}")
         if self.train_split not in ("train", "all"):
             raise ValueError(f"train_split must be train or all, got {self.train_split!r}")
+        if self.model:
+            import inspect
+
+            from .model import NlcapConfig
+
+            known = set(inspect.signature(NlcapConfig.__init__).parameters) - {"self", "kwargs"}
+            bad = sorted(set(self.model) - known)
+            if bad:
+                raise ValueError(f"unknown model settings {bad}; see nlcap.model.NlcapConfig")
         if self.vocab == "natural" and not self.captions:
             raise ValueError("--vocab natural needs --captions DIR (from nlcap captions import)")
 
@@ -285,11 +299,13 @@ def make_model(cfg: TrainConfig, vocab, emb, n_past: int = 20, n_future: int = 3
 
     over: dict[str, Any] = {"dropout": cfg.dropout, "n_samples": cfg.n_samples,
                             "teacher_forcing": cfg.teacher_forcing,
+                            "description_dropout": cfg.description_dropout,
                             "past_steps": n_past, "future_steps": n_future}
     if not cfg.gan:
         over["gan_weight"] = 0.0
     if emb is not None:
         over["pretrained_embedding_dim"] = int(emb.shape[1])
+    over.update(cfg.model)
     mcfg = NlcapConfig.for_vocabulary(vocab, variant=cfg.variant, **over)
     return NlcapModel(mcfg, vocab=vocab, pretrained_embeddings=emb)
 

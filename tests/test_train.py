@@ -142,3 +142,28 @@ def test_sample_cli_with_an_edited_description(tiny, tmp_path, capsys):
     assert stop["samples"][0]["trajectory"] != left["samples"][0]["trajectory"]
     assert main(args + ["--description", "Fly"]) == 2
     assert "not in the vocabulary" in capsys.readouterr().err
+
+
+def test_model_settings_from_the_config_are_checked(tiny, tmp_path):
+    with pytest.raises(ValueError, match="unknown model settings"):
+        TrainConfig(data="x", out="y", model={"sentence_hiden": 16}).validate()
+    train(_cfg(tiny, tmp_path / "h", decoder="ours", epochs=1, model={"sentence_hidden": 6}))
+    cfg = json.loads((tmp_path / "h" / "checkpoint" / "config.json").read_text())
+    assert cfg["sentence_hidden"] == 6 and cfg["description_dropout"] == 0.1
+
+
+@pytest.mark.slow
+def test_table_rows_trained_in_parallel_match_one_trained_here(tiny, tmp_path, capsys):
+    """`nlcap table --jobs 2` trains rows in worker processes; the lstm row is the same as
+    a run trained and evaluated in this process with the same settings."""
+    from nlcap.cli import main
+
+    assert main(["table", "--data", str(tiny), "--quick", "--jobs", "2", "--json",
+                 "--out", str(tmp_path / "t")]) == 0
+    rows = json.loads(capsys.readouterr().out)["rows"]
+    assert [r["model"] for r in rows] == ["constant_velocity", "lstm", "mha", "ours_no_attention",
+                                          "ours_no_agent_attention", "ours"]
+    train(TrainConfig(data=str(tiny), out=str(tmp_path / "lstm"), decoder="lstm", epochs=2,
+                      seed=0, max_train_scenes=400, progress=False))
+    here = evaluate_run(str(tmp_path / "lstm"), load_scenes(tiny), seed=0)
+    assert rows[1] == here
