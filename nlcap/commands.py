@@ -37,8 +37,10 @@ def register(sub: argparse._SubParsersAction) -> None:
 
     p = sub.add_parser("demo", help="the main job on the embedded default",
                        description="The main job on the embedded default: simulate SUMO "
-                                   "scenes, label them with the synthetic language, train the "
-                                   "language-based predictor, evaluate it beside constant "
+                                   "scenes, label them with the synthetic language, write and "
+                                   "import English captions, build the natural vocabulary, "
+                                   "train the language-based predictor with each vocabulary "
+                                   "and the LSTM baseline, print their table beside constant "
                                    "velocity, and sample sentences and trajectories for a "
                                    "test scene (with an edited description).")
     p.add_argument("--out", type=Path, default=Path("demo_out"), help="output folder")
@@ -46,6 +48,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--epochs", type=positive_int, default=10)
     p.add_argument("--seed", type=nonneg_int, default=0)
     p.add_argument("--workers", type=positive_int, default=2)
+    p.add_argument("--no-progress", dest="progress", action="store_false",
+                   help="no progress bars")
     p.set_defaults(func=cmd_demo)
 
 
@@ -124,19 +128,30 @@ def cmd_info(a: argparse.Namespace) -> int:
 
 
 def cmd_demo(a: argparse.Namespace) -> int:
+    import shutil
+
     from .cli import main as nlcap
     from .viz import plot_scenes
 
     out: Path = a.out
     out.mkdir(parents=True, exist_ok=True)
-    data, run = out / "sumo", out / "run"
+    data, run, run_nat, run_lstm = out / "sumo", out / "run", out / "run_natural", out / "run_lstm"
+    csv, caps, vocab = out / "captions.csv", out / "captions", out / "vocab"
+    seed = str(a.seed)
     t0 = time.perf_counter()
+    n_steps = 9
 
     def step(k: int, text: str) -> None:
-        print(f"[{k}/6 {time.perf_counter() - t0:5.0f} s] {text}", flush=True)
+        print(f"[{k}/{n_steps} {time.perf_counter() - t0:5.0f} s] {text}", flush=True)
 
+    def fresh(p: Path) -> Path:
+        if p.exists():
+            shutil.rmtree(p) if p.is_dir() else p.unlink()
+        return p
+
+    progress = [] if a.progress else ["--no-progress"]
     step(1, f"simulate {a.scenes} scenes with SUMO (seed {a.seed}) -> {data}")
-    s = _simulate(data, a.scenes, a.seed, a.workers, overwrite=True)
+    s = _simulate(data, a.scenes, a.seed, a.workers, overwrite=True, progress=a.progress)
     print(json.dumps(_brief(s)))
     ds = open_dataset(data)
     kinds = _scene_kinds(ds)
@@ -151,31 +166,65 @@ def cmd_demo(a: argparse.Namespace) -> int:
                       titles=[f"{ds[i].scenario_id} [{kinds[i]}]" for i in picks])
     print(f"wrote {png} (lanes grey, past solid, future dashed)")
     step(2, "label every agent's future with the synthetic language -> column 'descriptions'")
-    _ok(nlcap(["annotate", str(data), "--seed", str(a.seed)]))
-    step(3, f"train the language-based predictor ({a.epochs} epochs) -> {run}")
-    if run.exists():
-        import shutil
-
-        shutil.rmtree(run)
+    _ok(nlcap(["annotate", str(data), "--seed", seed]))
+    step(3, f"write English captions (machine-written from SUMO's record, 2 per agent) and "
+            f"import them -> {caps}")
+    _ok(nlcap(["captions", "write", str(data), "--out", str(fresh(csv)), "--seed", seed,
+               "--per-agent", "2"]))
+    _ok(nlcap(["captions", "import", str(csv), "--scenes", str(data), "--out", str(fresh(caps))]))
+    step(4, f"build the natural vocabulary (spaCy tokens, GloVe 6B 50-d) -> {vocab}")
+    _ok(nlcap(["vocab", "build", "--captions", str(caps), "--out", str(fresh(vocab))]))
+    step(5, f"train the language-based predictor, synthetic vocabulary ({a.epochs} epochs) "
+            f"-> {run}")
     _ok(nlcap(["train", "--data", str(data), "--vocab", "synthetic", "--epochs", str(a.epochs),
-               "--seed", str(a.seed), "--out", str(run), "--no-progress"]))
-    step(4, "evaluate on the test split: constant velocity, then the trained model")
-    _ok(nlcap(["evaluate", "cv", "--data", str(data), "--seed", str(a.seed)]))
-    _ok(nlcap(["evaluate", str(run), "--data", str(data), "--seed", str(a.seed)]))
+               "--seed", seed, "--out", str(fresh(run)), *progress]))
+    step(6, f"train it with the natural vocabulary ({a.epochs} epochs) -> {run_nat}")
+    _ok(nlcap(["train", "--data", str(data), "--vocab", "natural", "--captions", str(caps),
+               "--vocab-dir", str(vocab), "--epochs", str(a.epochs), "--seed", seed,
+               "--out", str(fresh(run_nat)), *progress]))
+    step(7, f"train the plain LSTM decoder baseline ({a.epochs} epochs) -> {run_lstm}")
+    _ok(nlcap(["train", "--data", str(data), "--decoder", "lstm", "--epochs", str(a.epochs),
+               "--seed", seed, "--out", str(fresh(run_lstm)), *progress]))
+    step(8, "evaluate on the test split")
+    rows = _demo_table(ds, run, run_nat, run_lstm, str(caps), a.seed)
     from .train import split_indices
 
     test = split_indices(ds)["test"]
     jt = [i for i in test if kinds[i] == "junction"] or test
     i = jt[0]
-    step(5, f"sample 6 sentences and trajectories for test scene {i} -> {out / 'sample.png'}")
-    _ok(nlcap(["sample", str(run), "--data", str(data), "--index", str(i), "-n", "6",
-               "--seed", str(a.seed), "--plot", str(out / "sample.png")]))
-    step(6, "edit the words: the same scene with the description 'SlowDown Stop'")
+    step(9, f"sample sentences and trajectories for test scene {i} -> {out / 'sample.png'}")
+    for r, name in ((run, "synthetic"), (run_nat, "natural")):
+        print(f"{name} vocabulary:")
+        _ok(nlcap(["sample", str(r), "--data", str(data), "--index", str(i), "-n", "6",
+                   "--seed", seed, "--plot", str(out / f"sample_{name}.png")]))
+    print("edit the words: the same scene with the description 'SlowDown Stop'")
     _ok(nlcap(["sample", str(run), "--data", str(data), "--index", str(i), "-n", "3",
-               "--seed", str(a.seed), "--description", "SlowDown Stop",
+               "--seed", seed, "--description", "SlowDown Stop",
                "--plot", str(out / "sample_edited.png")]))
-    print(f"done in {time.perf_counter() - t0:.0f} s; outputs in {out}/")
+    (out / "table.json").write_text(json.dumps({"rows": rows}, indent=1))
+    print(f"done in {time.perf_counter() - t0:.0f} s; outputs in {out}/ (table.json, *.png, "
+          f"run folders)")
     return 0
+
+
+def _demo_table(ds, run: Path, run_nat: Path, run_lstm: Path, captions: str, seed: int
+                ) -> list[dict]:
+    from .evaluate import evaluate, evaluate_run, format_table
+    from .run_cli import _quiet_transformers
+
+    _quiet_transformers()
+    rows = [evaluate(ds, None, seed=seed), evaluate_run(str(run_lstm), ds, seed=seed)]
+    syn = evaluate_run(str(run), ds, seed=seed)
+    nat = evaluate_run(str(run_nat), ds, seed=seed, captions=captions)
+    syn["model"], nat["model"] = "ours synthetic", "ours natural"
+    rows += [syn, nat]
+    print(format_table(rows))
+    print(f"(per-agent best of 6, {syn['convention']} minima; {syn['agents']} agents of "
+          f"{syn['scenes']} test scenes; entropy {syn['entropy_mode']} in "
+          f"{syn['entropy_units']}; token recall: most likely sentence, @6: best of 6 samples)")
+    print(f"natural vocabulary: BLEU {nat['bleu']:.2f} ({nat['bleu_signature']}), "
+          f"content-word recall {nat['content_word_recall']:.3f}")
+    return rows
 
 
 def _ok(rc: int) -> None:
