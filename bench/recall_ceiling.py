@@ -15,7 +15,7 @@ knows every agent's future exactly:
   likely sentence can do);
 - ``best_of_6``: the best of 6 other draws per agent (what ``token_recall@6`` of a model
   that sampled the labeller's distribution exactly would be);
-- ``any_word``: every word any draw used, as one bag (an upper bound on ``best_of_N``).
+- ``any_word``: every word any draw used, once each, as one sentence.
 
 Recall is multiset, micro-averaged over described agents, as in ``nlcap evaluate``.
 """

@@ -1,0 +1,51 @@
+"""Speed of ``nlcap evaluate`` (:func:`nlcap.evaluate.evaluate`) on simulated scenes, CPU.
+
+Simulates SUMO windows (500 with --quick, else 3000), labels them with the synthetic
+language, and times the whole evaluation of a paper-sized ``ours`` model (synthetic
+vocabulary, untrained weights: the same work as a trained one) over every scene: the N = 6
+samples, the most likely sentence, the conditioned and the all-``<pad>`` samples, both min
+conventions, KDE entropy (both modes), KDE NLL, token recall and precision, the per-token
+breakdown. One torch thread (the CLI's default).
+
+- ``evaluate_agents_per_s``: evaluated agents per second of wall clock;
+- ``evaluate_s_per_10k_agents``: the same as seconds for 10,000 agents (goal: under 60);
+- ``evaluate_cv_agents_per_s``: constant velocity, the same metrics without a model.
+"""
+
+from __future__ import annotations
+
+import tempfile
+import time
+from pathlib import Path
+
+
+def run(quick: bool) -> dict[str, float]:
+    import torch
+
+    from nlcap.cli import main as nlcap
+    from nlcap.data import load_scenes
+    from nlcap.evaluate import evaluate
+    from nlcap.model import NlcapModel
+    from nlcap.vocab.base import SyntheticVocabulary
+
+    torch.set_num_threads(1)
+    n = 500 if quick else 3000
+    with tempfile.TemporaryDirectory() as tmp:
+        d = Path(tmp) / "sumo"
+        assert nlcap(["simulate", "--scenes", str(n), "--seed", "3", "--workers", "2",
+                      "--out", str(d), "--no-progress", "--json"]) == 0
+        assert nlcap(["annotate", str(d), "--seed", "3"]) == 0
+        ds = load_scenes(d)
+        torch.manual_seed(0)
+        model = NlcapModel.for_vocabulary(SyntheticVocabulary(), "ours").eval()
+        evaluate(ds, model, split="all", max_scenes=16)  # warm-up
+        t = time.perf_counter()
+        res = evaluate(ds, model, split="all")
+        dt = time.perf_counter() - t
+        t = time.perf_counter()
+        cv = evaluate(ds, None, split="all")
+        dt_cv = time.perf_counter() - t
+    return {"evaluate_agents": float(res["agents"]),
+            "evaluate_agents_per_s": res["agents"] / dt,
+            "evaluate_s_per_10k_agents": 1e4 * dt / res["agents"],
+            "evaluate_cv_agents_per_s": cv["agents"] / dt_cv}
