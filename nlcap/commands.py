@@ -186,6 +186,7 @@ def cmd_demo(a: argparse.Namespace) -> int:
     _ok(nlcap(["train", "--data", str(data), "--decoder", "lstm", "--epochs", str(a.epochs),
                "--seed", seed, "--out", str(fresh(run_lstm)), *progress]))
     step(8, "evaluate on the test split")
+    ds = open_dataset(data)  # again: annotate added the descriptions column
     rows = _demo_table(ds, run, run_nat, run_lstm, str(caps), a.seed)
     from .train import split_indices
 

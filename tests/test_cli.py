@@ -48,3 +48,18 @@ def test_simulate_cli_writes_dataset(tmp_path):
     assert r.returncode == 0, r.stderr
     out = json.loads(r.stdout)
     assert out["scenes"] == 5 and "trivial_share" in out and "window_kinds" in out
+
+
+@pytest.mark.slow
+def test_demo_runs_every_stage_on_a_tiny_budget(tmp_path):
+    """The main job end to end (both vocabularies, the baseline, the table, the samples)."""
+    out = tmp_path / "demo"
+    r = run("demo", "--out", str(out), "--scenes", "120", "--epochs", "1", "--no-progress")
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert "[9/9" in r.stdout and "BLEU" in r.stdout
+    rows = json.loads((out / "table.json").read_text())["rows"]
+    assert [x["model"] for x in rows] == ["constant_velocity", "lstm", "ours synthetic",
+                                          "ours natural"]
+    assert "bleu" in rows[3] and "token_recall@6" in rows[2]
+    for png in ("scenes.png", "sample_synthetic.png", "sample_natural.png", "sample_edited.png"):
+        assert (out / png).stat().st_size > 0, png
