@@ -29,9 +29,21 @@ Follow Agent#k      SUMO's leader is agent k for >= ``FOLLOW_MIN`` future steps 
                     one of those steps (SUMO reports vehicles on foe lanes of a junction ahead:
                     crossing traffic, waited for rather than followed)
 Yield Agent#k       a SUMO yield record to agent k entering the junction in the future; don't
-                    care: records up to ``YIELD_PAST`` steps before t0 (still yielding at t0),
-                    and a target already inside a junction when the window starts (sumo.py
-                    keeps only yields whose junction entry lies inside the window)
+                    care: records up to ``YIELD_PAST`` steps before t0 (still yielding at t0);
+                    a target already inside a junction when the window starts (sumo.py
+                    keeps only yields whose junction entry lies inside the window); records
+                    whose two connections (matched to the agents' centre positions inside the
+                    junction) stay more than ``LANES_MEET`` m apart (SUMO's right of way is
+                    per pair of roads: a turn gives way to every connection into the same
+                    road, whichever lane, so turns into parallel lanes 3.2 m apart are a
+                    SUMO yield whose paths never meet, while the issue's Yield needs paths
+                    that intersect; measured, matched pairs are either <= 0.3 m or >= 1.7 m
+                    apart); and two cases sumo.py cannot record, since it records at the
+                    target's junction entry and only foes that entered before it: agent k
+                    entering a junction while the target waits inside it (a left turn at
+                    SUMO's internal waiting point), and agent k passing a junction that the
+                    target's last lane leads into (the target has not entered it by the
+                    window's end: its entry, and any record, come after the window)
 MoveFast/Slow,      reference is SUMO's own speed (scene.velocity) through the same rules
 SpeedUp/SlowDown    (classes with hysteresis, unsmoothed; the two-window acceleration test): a
                     consistency check of the position-based speed, not an independent truth
@@ -63,6 +75,10 @@ FLICKER = 10
 FOLLOW_MIN = 10
 CROSSING_DEG = 60.0
 YIELD_PAST = 15
+LANES_MEET = 1.0  # m: connections closer than this meet (crossing, or merging into one lane)
+CONN_FIT = 1.0  # m: mean distance of a passage's positions to the connection it is matched to
+CONN_MIN_STEPS = 3
+CONN_TIE = 0.3  # m: connections fitting within this of the best are all candidates
 GOALS = {"TurnLeft": 0.95, "TurnRight": 0.95, "LaneChangeLeft": 0.95, "LaneChangeRight": 0.95,
          "Stop": 0.95, "Follow": 0.85, "Yield": 0.85}
 EVAL_TOKENS = ("MoveFast", "MoveSlow", "Stop", "SpeedUp", "SlowDown", "TurnLeft", "TurnRight",
@@ -114,8 +130,12 @@ def truth(scene, cfg: syn.SyntheticConfig):
     T, t0 = scene.n_steps, scene.n_past - 1
     vid_index = {v: k for k, v in enumerate(scene.track_ids)}
     ref = _speed_ref(scene, cfg)
+    junc: dict = {k: r.get("junctions", []) for k, r in enumerate(meta["agents"])}
+    junc["conns"] = _connections(scene) if any(r.get("yields") for r in meta["agents"]) else {}
     out = []
     for a, rec in enumerate(meta["agents"]):
+        ahead = _junctions_ahead(scene, a) if any(junc[k] for k in range(len(meta["agents"]))
+                                                   if k != a) else set()
         pos, dc = set(ref[a]), set()
         yaw = np.degrees(np.unwrap(scene.heading[a].astype(np.float64)))
         for enter, exit_, d, *_ in rec.get("junctions", []):
@@ -186,16 +206,165 @@ def truth(scene, cfg: syn.SyntheticConfig):
                 for k in range(scene.n_agents):
                     if k != a:
                         dc.add(("Yield", k))
+        for k in _unrecorded_yields(scene, junc, a, ahead):
+            dc.add(("Yield", k))
         for s, vid in rec.get("yields", []):
             k = vid_index.get(vid)
             if k is None:
                 continue
             if t0 < s <= T - 1:
-                pos.add(("Yield", k))
+                if _lanes_apart(scene, junc, a, k, s):
+                    dc.add(("Yield", k))
+                else:
+                    pos.add(("Yield", k))
             elif t0 - YIELD_PAST <= s <= t0:
                 dc.add(("Yield", k))
         out.append((pos, dc))
     return out
+
+
+# ----------------------------------------------------------------------------- yield truth
+def _densify(poly: np.ndarray, step: float = 0.5) -> np.ndarray:
+    seg = np.sqrt(((poly[1:] - poly[:-1]) ** 2).sum(-1))
+    cum = np.concatenate([[0.0], np.cumsum(seg)])
+    q = np.linspace(0.0, cum[-1], max(2, int(np.ceil(cum[-1] / step)) + 1))
+    return np.stack([np.interp(q, cum, poly[:, 0]), np.interp(q, cum, poly[:, 1])], -1)
+
+
+def _junction_id(lane_id: str) -> str:
+    """``:J_3_0`` (a SUMO internal lane) -> ``J``."""
+    return lane_id[1:].rsplit("_", 2)[0]
+
+
+def _connections(scene) -> dict[str, list[np.ndarray]]:
+    """Per junction: the path of each connection through it (the internal lane leaving an
+    incoming lane, then the internal lanes it continues on), densified to 0.5 m."""
+    byid = {ln.id: ln for ln in scene.lanes}
+    out: dict[str, list[np.ndarray]] = {}
+    for ln in scene.lanes:
+        if not ln.is_intersection or any(byid[p].is_intersection for p in ln.predecessors
+                                         if p in byid):
+            continue
+        parts, cur = [ln.centerline], ln
+        for _ in range(3):
+            nxt = [byid[x] for x in cur.successors if x in byid and byid[x].is_intersection]
+            if len(nxt) != 1:
+                break
+            cur = nxt[0]
+            parts.append(cur.centerline)
+        out.setdefault(_junction_id(ln.id), []).append(
+            _densify(np.concatenate(parts).astype(np.float64)))
+    return out
+
+
+def _passage_paths(scene, conns, a: int, enter: int, exit_: int, jid: str) -> list[np.ndarray]:
+    """The connections agent ``a`` may have driven through junction ``jid``.
+
+    SUMO's steps enter..exit are those of the vehicle's front; positions are its centre,
+    half a length behind (6 m for a bus), so the centre's junction steps are found by the
+    distance travelled. Candidates: connections the centre's positions fit within
+    ``CONN_FIT`` m on average, and within ``CONN_TIE`` m of the best fit (several where
+    the observed part does not tell them apart). Empty: not identifiable in the window
+    (fewer than ``CONN_MIN_STEPS`` observed centre positions inside)."""
+    from nlcap.sources.sumo import VTYPES
+
+    T = scene.n_steps
+    v = np.nonzero(scene.valid[a])[0]
+    if len(v) < 2 or not conns.get(jid):
+        return []
+    p = scene.positions[a, v].astype(np.float64)
+    cum = np.concatenate([[0.0], np.cumsum(np.sqrt(((p[1:] - p[:-1]) ** 2).sum(-1)))])
+    vt = scene.meta["sumo"]["agents"][a].get("vtype", "car")
+    half = 0.5 * (VTYPES[vt][2] if vt in VTYPES else 4.5)
+    lo = np.interp(enter, v, cum) + half
+    hi = np.interp(exit_, v, cum) + half if exit_ < T - 1 else np.inf
+    inside = (cum >= lo) & (cum <= hi)
+    if inside.sum() < CONN_MIN_STEPS:
+        return []
+    q = p[inside]
+    fit = np.array([np.sqrt(((q[:, None] - c[None]) ** 2).sum(-1)).min(1).mean()
+                    for c in conns[jid]])
+    best = float(fit.min())
+    if best > CONN_FIT:
+        return []
+    return [conns[jid][k] for k in np.nonzero(fit <= best + CONN_TIE)[0]]
+
+
+def _lanes_apart(scene, junc, a: int, k: int, s: int) -> bool:
+    """Do the connections of a SUMO yield record (``a`` entered a junction at step ``s``
+    giving way to ``k``) stay more than ``LANES_MEET`` m apart? SUMO's right of way is
+    decided per pair of roads, so a connection gives way to every connection into the
+    same road whichever lane it takes: two turns into parallel lanes 3.2 m apart are a
+    yield in SUMO's record but their paths never meet (the issue's Yield needs paths that
+    intersect). False unless every connection either agent may have taken is identified
+    and apart from every one the other may have taken."""
+    ja = [x for x in junc[a] if x[0] == s]
+    if not ja:
+        return False
+    jid = ja[0][3]
+    jk = [x for x in junc[k] if x[3] == jid]
+    if not jk:
+        return False
+    conns = junc["conns"]
+    pa = _passage_paths(scene, conns, a, ja[0][0], ja[0][1], jid)
+    pk = _passage_paths(scene, conns, k, jk[0][0], jk[0][1], jid)
+    if not pa or not pk:
+        return False
+    d = min(float(np.sqrt(((x[:, None] - y[None]) ** 2).sum(-1)).min()) for x in pa for y in pk)
+    return d > LANES_MEET
+
+
+def _unrecorded_yields(scene, junc, a: int, ahead: set[str]) -> list[int]:
+    """Other agents ``a`` may give way to where sumo.py keeps no record (don't care).
+
+    sumo.py records a yield when the target *enters* a junction, to foes that entered
+    before it, and only entries inside the window; so it misses (1) a target waiting
+    inside a junction (SUMO's internal waiting point of a left turn) for a foe that enters
+    after the target did, and (2) a target that ends the window on a lane leading into a
+    junction (``ahead``: waiting at the stop line) which another agent crosses in the
+    window: its entry, and the record, come after the window.
+    """
+    t0 = scene.n_past - 1
+    out = []
+    for k in range(scene.n_agents):
+        if k == a:
+            continue
+        for ek, xk, _d, jk, *_ in junc[k]:
+            if xk <= t0 - YIELD_PAST:
+                continue
+            inside = any(ja == jk and ea < ek <= xa and xa > t0
+                         for ea, xa, _da, ja, *_ in junc[a])
+            entered = any(ja == jk for _e, _x, _da, ja, *_ in junc[a])
+            if inside or (jk in ahead and not entered):
+                out.append(k)
+                break
+    return out
+
+
+def _junctions_ahead(scene, a: int) -> set[str]:
+    """Junctions the normal lane under agent ``a``'s last position leads into (the lane
+    within 2 m running within 45 deg of its heading, nearest first)."""
+    v = np.nonzero(scene.valid[a])[0]
+    if len(v) == 0:
+        return set()
+    p = scene.positions[a, v[-1]].astype(np.float64)
+    h = float(scene.heading[a, v[-1]])
+    u = np.array([np.cos(h), np.sin(h)])
+    best, bd = None, 2.0
+    for ln in scene.lanes:
+        if ln.is_intersection:
+            continue
+        c = ln.centerline.astype(np.float64)
+        e = c[1:] - c[:-1]
+        den = np.maximum((e * e).sum(-1), 1e-12)
+        t = np.clip(((p - c[:-1]) * e).sum(-1) / den, 0, 1)
+        d = np.sqrt((((c[:-1] + t[:, None] * e) - p) ** 2).sum(-1))
+        q = int(np.argmin(d))
+        if d[q] <= bd and (e[q] @ u) >= np.cos(np.radians(45.0)) * np.sqrt(den[q]):
+            best, bd = ln, float(d[q])
+    if best is None:
+        return set()
+    return {_junction_id(x) for x in best.successors if x.startswith(":")}
 
 
 def _key(x):

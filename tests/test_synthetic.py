@@ -266,6 +266,133 @@ def test_yield_beyond_the_window_through_a_junction_lane():
     assert "Yield" not in seg_tokens(ann)
 
 
+def _junction_target():
+    """A target that slows to 1 m/s and ends inside a junction lane at x = -3 (moving +x);
+    the other crosses x = 2 going +y at step 15 (before the target can get there)."""
+    t = np.arange(T)
+    v = np.clip(8.0 - 0.25 * np.maximum(t - 10, 0), 1.0, None)
+    x = np.cumsum(v * DT)
+    x = x - x[-1] - 3.0
+    target = np.stack([x, np.zeros(T)], 1)
+    other = np.stack([np.full(T, 2.0), 8.0 * (t - 15) * DT], 1)
+    return target, other
+
+
+def test_yield_extension_follows_the_lane_running_the_agents_way():
+    """Inside a junction the nearest lane may belong to another connection: here one
+    running the opposite way through the target's last point (then turning off south)
+    is nearer than the target's own straight lane (0.2 m off). The extension must start
+    on the lane running the target's way, which meets the other's path."""
+    a = Lane("A", np.array([[-100.0, 0.2], [-6.0, 0.2]]), successors=("I",))
+    i_ = Lane("I", np.array([[-6.0, 0.2], [0.0, 0.2], [6.0, 0.2]]), is_intersection=True,
+              predecessors=("A",), successors=("B",))
+    b = Lane("B", np.array([[6.0, 0.2], [100.0, 0.2]]), predecessors=("I",))
+    d = Lane("D", np.array([[6.0, 0.0], [-6.0, 0.0], [-6.0, -30.0]]), is_intersection=True)
+    target, other = _junction_target()
+    sc = make_scene([target, other], [a, i_, b, d])
+    ann = annotate([sc], return_segments=True)
+    assert [(tk, r) for tk, s, e, r in ann.segments[0][0] if tk == "Yield"] == [("Yield", 1)]
+    # the start lane itself: I (index 1), not the nearer D (index 3) running the other way
+    ch = syn._Chunk([sc], SyntheticConfig())
+    lane = syn._lanes(ch, SyntheticConfig(), np.ones(2, bool), np.zeros((2, T), np.float32))
+    g = syn._start_lanes(ch, SyntheticConfig(), lane, np.array([0]), np.array([T - 1]),
+                         np.zeros((2, T), np.float32))
+    assert g.tolist() == [1]
+    g = syn._start_lanes(ch, SyntheticConfig(), lane, np.array([0]), np.array([T - 1]),
+                         np.full((2, T), 180.0, np.float32))  # heading -x: D
+    assert g.tolist() == [3]
+    g = syn._start_lanes(ch, SyntheticConfig(), lane, np.array([0]), np.array([T - 1]),
+                         np.full((2, T), 90.0, np.float32))  # across both: none
+    assert g.tolist() == [-1]
+
+
+def test_yield_extension_from_a_lane_leading_into_a_junction():
+    """A target waiting before the junction (on its incoming lane, whose only successor is
+    the junction lane): the extension runs on through the junction and meets the other's
+    path there."""
+    a = Lane("A", np.array([[-100.0, 0.0], [-1.0, 0.0]]), successors=("I",))
+    i_ = Lane("I", np.array([[-1.0, 0.0], [3.0, 0.0], [8.0, 0.0]]), is_intersection=True,
+              predecessors=("A",), successors=("B",))
+    b = Lane("B", np.array([[8.0, 0.0], [100.0, 0.0]]), predecessors=("I",))
+    target, other = _junction_target()
+    target = target - np.array([1.5, 0.0])  # ends at x = -4.5, still on A
+    ann = annotate([make_scene([target, other], [a, i_, b])], return_segments=True)
+    assert [(tk, r) for tk, s, e, r in ann.segments[0][0] if tk == "Yield"] == [("Yield", 1)]
+    # the same lane leading nowhere near a junction: no extension, no Yield
+    a2 = Lane("A", np.array([[-100.0, 0.0], [-1.0, 0.0]]), successors=("B",))
+    b2 = Lane("B", np.array([[-1.0, 0.0], [100.0, 0.0]]), predecessors=("A",))
+    ann = annotate([make_scene([target, other], [a2, b2])], return_segments=True)
+    assert "Yield" not in seg_tokens(ann)
+
+
+def _filters_bench():
+    import importlib.util
+    import sys
+
+    name = "bench_filters"
+    if name in sys.modules:
+        return sys.modules[name]
+    root = Path(__file__).resolve().parents[1]
+    spec = importlib.util.spec_from_file_location(name, root / "bench" / "filters.py")
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules[name] = mod
+    spec.loader.exec_module(mod)  # type: ignore[union-attr]
+    return mod
+
+
+def _sumo_scene(tracks, lanes, agents):
+    sc = make_scene(tracks, lanes)
+    meta = {"window_kind": "junction", "net": {"kind": "grid", "junction_type": "priority"},
+            "agents": [{"vehicle_id": f"a{k}", "vtype": "car", "lane_changes": [],
+                        "stops": [], "leader": [], **rec} for k, rec in enumerate(agents)]}
+    return sc.replace(meta={"sumo": meta})
+
+
+def test_bench_yield_truth_rules():
+    """bench/filters.py: a SUMO yield record between connections whose lanes never meet
+    (turns into parallel lanes 3.2 m apart) is don't care; between crossing connections it
+    is a true Yield; a foe entering the junction while the target waits inside it is don't
+    care (sumo.py records only foes that entered first)."""
+    F = _filters_bench()
+    cfg = SyntheticConfig()
+    t = np.arange(T)
+    # junction J: a's connection along y = 0, a parallel one at y = 3.2, a crossing one at x = 0
+    lanes = [Lane(":J_0_0", np.array([[-10.0, 0.0], [10.0, 0.0]]), is_intersection=True),
+             Lane(":J_1_0", np.array([[-10.0, 3.2], [10.0, 3.2]]), is_intersection=True),
+             Lane(":J_2_0", np.array([[0.0, -10.0], [0.0, 10.0]]), is_intersection=True)]
+    a = np.stack([-20.0 + 0.6 * t, np.zeros(T)], 1)  # in J (x >= -10) from step ~17
+    par = np.stack([-14.0 + 0.8 * t, np.full(T, 3.2)], 1)
+    cross = np.stack([np.zeros(T), -14.0 + 0.8 * t], 1)
+    jun = lambda e, x: [[e, x, "straight", "J"]]  # noqa: E731
+    for other, lanes_meet in ((par, False), (cross, True)):
+        sc = _sumo_scene([a, other], lanes,
+                         [{"junctions": jun(25, 49), "yields": [[25, "a1"]]},
+                          {"junctions": jun(5, 30), "yields": []}])
+        pos, dc = F.truth(sc, cfg)[0]
+        assert (("Yield", 1) in pos) is lanes_meet
+        assert (("Yield", 1) in dc) is not lanes_meet
+    # the other enters J at 35, while the target (in J since 25) still waits inside
+    sc = _sumo_scene([a, cross], lanes, [{"junctions": jun(25, 49), "yields": []},
+                                         {"junctions": jun(35, 49), "yields": []}])
+    pos, dc = F.truth(sc, cfg)[0]
+    assert ("Yield", 1) in dc and ("Yield", 1) not in pos
+    # ... but a foe that passed J before the target arrived, unrecorded, is a true negative
+    sc = _sumo_scene([a, cross], lanes, [{"junctions": jun(25, 49), "yields": []},
+                                         {"junctions": jun(5, 20), "yields": []}])
+    pos, dc = F.truth(sc, cfg)[0]
+    assert ("Yield", 1) not in dc and ("Yield", 1) not in pos
+    # a target ending the window on a lane into J (its entry, and any record, come later)
+    # while the other crosses J: don't care; driving away from J: a true negative
+    inl = Lane("in", np.array([[-40.0, 0.0], [-10.0, 0.0]]), successors=(":J_0_0",))
+    wait = np.stack([np.minimum(-30.0 + 0.6 * t, -12.0), np.zeros(T)], 1)
+    away = np.stack([-12.0 - 0.6 * t, np.zeros(T)], 1)
+    for tr, ahead in ((wait, True), (away, False)):
+        sc = _sumo_scene([tr, cross], lanes + [inl], [{"junctions": [], "yields": []},
+                                                      {"junctions": jun(10, 30), "yields": []}])
+        pos, dc = F.truth(sc, cfg)[0]
+        assert (("Yield", 1) in dc) is ahead and ("Yield", 1) not in pos
+
+
 # ------------------------------------------------------------------------ the chain
 def many_scenes(n=40, seed=0):
     rng = np.random.default_rng(seed)

@@ -50,11 +50,15 @@ Yield Agent#k       paths meet (within ``yield_buffer``, or cross), the other ag
                     from more than ``yield_prefix`` away, the other agent starts more than
                     ``yield_initial_distance`` from the target's approach, and the target slows
                     on its approach (drops by ``yield_min_slowdown`` or nearly stops). Paths
-                    are the window trajectories at ``yield_time_step``; with a map, inside a
+                    are the window trajectories at ``yield_time_step``; with a map, at a
                     junction they are extended along the lane graph (``yield_extend`` metres,
                     arrival times extrapolated) because the meeting area often lies beyond
-                    the window's end. The segment runs from the other agent's arrival to the
-                    target's.
+                    the window's end: from the lane under the agent's end (start) point that
+                    runs within ``yield_lane_heading`` of its heading (in a junction the
+                    nearest lane is often another connection's) through unique successors
+                    (predecessors), where that chain holds a junction lane, so also from a
+                    lane leading into one. The segment runs from the other agent's arrival
+                    to the target's.
 ==================  ==========================================================================
 
 Trajectories with fewer than ``min_valid_fraction`` valid steps, not observed at t = 0,
@@ -159,6 +163,8 @@ class SyntheticConfig:
     yield_extend: float = 20.0  # m; paths extended along junction lanes beyond the window
     yield_extend_speed: float = 2.0  # m/s; least speed assumed on those extensions
     yield_extend_spacing: float = 3.0  # m between points of an extension
+    yield_lane_heading: float = 45.0  # deg; an extension starts on a lane running within
+    #   this of the agent's heading (inside junctions the nearest lane often does not)
     # -- the description
     max_tokens: int = 8  # content tokens (M = max_tokens + 2 slots with <bos>, <eos>)
     max_agents: int = 4  # agents a description can refer to (select_agents)
@@ -644,7 +650,7 @@ def _annotate_chunk(scenes: list[Scene], cfg: SyntheticConfig, seed: int, want_s
     pairs = _pairs(ch, cfg, elig)
     if pairs is not None:
         for a, s, e, tk, r in (_follow(ch, cfg, pairs, heading, lane),
-                               _yield(ch, cfg, pairs, speed, lane)):
+                               _yield(ch, cfg, pairs, speed, lane, heading=heading)):
             seg_a.append(a)
             seg_s.append(s)
             seg_e.append(e)
@@ -888,7 +894,8 @@ def _lanes(ch: _Chunk, cfg: SyntheticConfig, elig: np.ndarray, heading: np.ndarr
     return {"label": full, "row": row, "colg": colg, "last_in": last_in, "final": final,
             "near2": g2, "succ_pad": succ_pad, "n_lanes": len(lanes), "lanes": lanes,
             "lane_scene": lane_scene, "pts": pts, "pt_off": np.concatenate([[0], np.cumsum(npts)]),
-            "is_int": is_int, "id_maps": id_maps, "lo": lo, "near_first": near_first}
+            "is_int": is_int, "id_maps": id_maps, "lo": lo, "near_first": near_first,
+            "seg_a": sa, "seg_b": sb, "seg_lane": seg_lane, "seg_scene": seg_scene}
 
 
 def _lane_block(ch, cfg, D3, S3, colg, is_int, V, has_links, scenes, lanes, lane_scene,
@@ -1194,13 +1201,88 @@ def _resample(poly: np.ndarray, spacing: float, max_len: float) -> tuple[np.ndar
     return np.stack([np.interp(q, cum, poly[:, 0]), np.interp(q, cum, poly[:, 1])], -1), q
 
 
+def _start_lanes(ch: _Chunk, cfg: SyntheticConfig, lane, agents: np.ndarray,
+                 steps: np.ndarray, heading: np.ndarray) -> np.ndarray:
+    """The lane an extension starts on, per agent: the nearest lane (within
+    ``lane_max_dist`` of the agent's point at ``steps``) running within
+    ``yield_lane_heading`` of the agent's heading there; among lanes within ``lane_tie`` of
+    that distance, the best aligned. Inside a junction, lanes of other connections (crossing,
+    opposite, or sharing the first metres of a turn) pass as near as the agent's own, so the
+    nearest lane alone often leads the path the wrong way. Returns chunk lane indices, -1
+    for none."""
+    out = np.full(len(agents), -1, np.int64)
+    sa, sb, seg_lane, seg_scene = lane["seg_a"], lane["seg_b"], lane["seg_lane"], lane["seg_scene"]
+    if len(agents) == 0 or len(sa) == 0:
+        return out
+    p = ch.pos[agents, steps].astype(np.float64)
+    li, ri = _cross_groups(ch.scene_of[agents], seg_scene, len(ch.scenes))
+    m = cfg.lane_max_dist
+    ok = ((np.minimum(sa[ri, 0], sb[ri, 0]) <= p[li, 0] + m)
+          & (np.maximum(sa[ri, 0], sb[ri, 0]) >= p[li, 0] - m)
+          & (np.minimum(sa[ri, 1], sb[ri, 1]) <= p[li, 1] + m)
+          & (np.maximum(sa[ri, 1], sb[ri, 1]) >= p[li, 1] - m))
+    li, ri = li[ok], ri[ok]
+    a, b = sa[ri].astype(np.float64), sb[ri].astype(np.float64)
+    d, _ = _point_seg(p[li, 0], p[li, 1], a[:, 0], a[:, 1], b[:, 0], b[:, 1], False)
+    e = b - a
+    h = np.radians(heading[agents, steps].astype(np.float64))[li]
+    cos = (e[:, 0] * np.cos(h) + e[:, 1] * np.sin(h)) / np.maximum(np.hypot(e[:, 0], e[:, 1]),
+                                                                     1e-9)
+    ok = (d <= m) & (cos >= math.cos(math.radians(cfg.yield_lane_heading)))
+    li, d, cos, gl = li[ok], d[ok], cos[ok], seg_lane[ri[ok]]
+    if len(li) == 0:
+        return out
+    dmin = np.full(len(agents), np.inf)
+    np.minimum.at(dmin, li, d)
+    near = d <= dmin[li] + cfg.lane_tie
+    li, cos, gl = li[near], cos[near], gl[near]
+    order = np.lexsort((-cos, li))  # per agent, best aligned first
+    first = np.concatenate([[True], li[order][1:] != li[order][:-1]])
+    out[li[order][first]] = gl[order][first]
+    return out
+
+
+def _chain_poly(gk: int, forward: bool, lane, scenes, offs) -> np.ndarray | None:
+    """The polyline of lane ``gk`` and the lanes that continue it (forward: successors,
+    else predecessors; depth 2, only a unique touching one), if that chain holds a junction
+    lane; else None."""
+    lanes, lane_scene, pts, off, is_int = (lane["lanes"], lane["lane_scene"], lane["pts"],
+                                           lane["pt_off"], lane["is_int"])
+    id_maps = lane["id_maps"]
+    si = int(lane_scene[gk])
+    m = id_maps.get(si)
+    if m is None:
+        m = {ln.id: offs[si] + q for q, ln in enumerate(scenes[si].lanes)}
+        id_maps[si] = m
+    chain = [gk]
+    for _ in range(2):
+        cur = chain[-1] if forward else chain[0]
+        ln = lanes[cur]
+        nxt = [m[x] for x in (ln.successors if forward else ln.predecessors) if x in m]
+        # the lane that continues this one (touching it); none or a fork: stop
+        end = pts[off[cur + 1] - 1] if forward else pts[off[cur]]
+        nxt = [h for h in nxt if float(np.abs(
+            (pts[off[h]] if forward else pts[off[h + 1] - 1]) - end).sum()) < 1.0]
+        if len(nxt) != 1:
+            break
+        if forward:
+            chain.append(nxt[0])
+        else:
+            chain.insert(0, nxt[0])
+    # only where the extension runs through a junction
+    if not any(is_int[c] for c in chain):
+        return None
+    return np.concatenate([pts[off[c]: off[c + 1]] for c in chain]).astype(np.float64)
+
+
 def _extensions(ch: _Chunk, cfg: SyntheticConfig, lane, agents: np.ndarray, forward: bool,
-                speed: np.ndarray):
+                speed: np.ndarray, heading: np.ndarray):
     """Paths beyond the window along the lane graph, for Yield.
 
-    forward: from the agent's last valid point along its closest lane there and the unique
-    successors of it (depth 2); backward: from its first valid point back along its closest
-    lane and unique predecessors. Only when an intersection lane is involved (a junction),
+    forward: from the agent's last valid point along its lane there (:func:`_start_lanes`:
+    near and running the agent's way) and the unique successors of it (depth 2); backward:
+    from its first valid point back along its lane and unique predecessors. Only when an
+    intersection lane is involved (a junction, including one the agent is about to enter),
     at most ``yield_extend`` metres. Returns (points [n, E, 2], times [n, E] in window steps,
     ok [n, E]); E = 0 without a map.
     """
@@ -1208,94 +1290,101 @@ def _extensions(ch: _Chunk, cfg: SyntheticConfig, lane, agents: np.ndarray, forw
     empty = (np.zeros((n, 0, 2), np.float32), np.zeros((n, 0)), np.zeros((n, 0), bool))
     if lane is None or lane.get("row") is None or n == 0:
         return empty
-    lanes, lane_scene, pts, off, is_int = (lane["lanes"], lane["lane_scene"], lane["pts"],
-                                           lane["pt_off"], lane["is_int"])
-    row = lane["row"][agents]
-    near = lane["near2"]
     T, dt = ch.T, ch.dt
     V = ch.valid[agents]
     anyv = V.any(1)
     step = np.where(anyv, (T - 1 - np.argmax(V[:, ::-1], 1)) if forward else np.argmax(V, 1), 0)
-    if forward:
-        g = np.where(row >= 0, near[np.maximum(row, 0), np.maximum(step - lane["lo"], 0), 0], -1)
-    else:
-        g = lane["near_first"][agents]
-    id_maps = lane["id_maps"]
+    g = _start_lanes(ch, cfg, lane, agents, step, heading)
+    g[~anyv] = -1
     scenes = ch.scenes
     offs = np.concatenate([[0], np.cumsum([len(sc.lanes) for sc in scenes])]).tolist()
-    spacing = cfg.yield_extend_spacing
-    out_p = []
+    cache = lane.setdefault("chain_cache", {})  # (start lane, forward) -> polyline or None
+    polys, rows = [], []
     for k in range(n):
         gk = int(g[k])
         if gk < 0:
-            out_p.append(None)
             continue
-        si = int(lane_scene[gk])
-        m = id_maps.get(si)
-        if m is None:
-            m = {ln.id: offs[si] + q for q, ln in enumerate(scenes[si].lanes)}
-            id_maps[si] = m
-        chain = [gk]
-        for _ in range(2):
-            cur = chain[-1] if forward else chain[0]
-            ln = lanes[cur]
-            nxt = [m[x] for x in (ln.successors if forward else ln.predecessors) if x in m]
-            # the lane that continues this one (touching it); none or a fork: stop
-            end = pts[off[cur + 1] - 1] if forward else pts[off[cur]]
-            nxt = [h for h in nxt if float(np.abs(
-                (pts[off[h]] if forward else pts[off[h + 1] - 1]) - end).sum()) < 1.0]
-            if len(nxt) != 1:
-                break
-            if forward:
-                chain.append(nxt[0])
-            else:
-                chain.insert(0, nxt[0])
-        # forward: only from inside a junction; backward: a junction on the way back
-        if (forward and not is_int[gk]) or not any(is_int[c] for c in chain):
-            out_p.append(None)
-            continue
-        poly = np.concatenate([pts[off[c]: off[c + 1]] for c in chain]).astype(np.float64)
-        a = int(agents[k])
-        p = ch.pos[a, step[k]].astype(np.float64)
-        # project p on the chain
-        s0, s1 = poly[:-1], poly[1:]
-        e = s1 - s0
-        den = np.maximum((e * e).sum(-1), 1e-12)
-        u = np.clip(((p - s0) * e).sum(-1) / den, 0, 1)
-        q = s0 + u[:, None] * e
-        kk = int(np.argmin(((q - p) ** 2).sum(-1)))
-        if forward:
-            rest = np.concatenate([q[kk: kk + 1], poly[kk + 1:]])
-        else:
-            rest = np.concatenate([q[kk: kk + 1], poly[: kk + 1][::-1]])
-        ext, arc = _resample(rest, spacing, cfg.yield_extend)
-        v = max(float(speed[a, step[k]]), cfg.yield_extend_speed)
-        tt = step[k] + (arc / v / dt if forward else -arc / v / dt)
-        if not forward:
-            ext, tt = ext[::-1], tt[::-1]
-        out_p.append((ext, tt))
-    E = max((len(x[0]) for x in out_p if x is not None), default=0)
+        key = (gk, forward)
+        if key not in cache:
+            cache[key] = _chain_poly(gk, forward, lane, scenes, offs)
+        if cache[key] is not None:
+            polys.append(cache[key] if forward else cache[key][::-1])  # walk from the agent
+            rows.append(k)
+    if not rows:
+        return empty
+    rows_a = np.array(rows)
+    # all chains at once: [m, L, 2] padded by repeating the last point (zero-length segments)
+    L = max(len(x) for x in polys)
+    poly = np.stack([np.concatenate([x, np.repeat(x[-1:], L - len(x), 0)]) for x in polys])
+    a = agents[rows_a]
+    st = step[rows_a]
+    p = ch.pos[a, st].astype(np.float64)
+    s0, e = poly[:, :-1], poly[:, 1:] - poly[:, :-1]
+    den = (e * e).sum(-1)
+    u = np.clip(((p[:, None] - s0) * e).sum(-1) / np.maximum(den, 1e-12), 0, 1)
+    q = s0 + u[..., None] * e
+    d2 = np.where(den > 0, ((q - p[:, None]) ** 2).sum(-1), np.inf)
+    d2[:, 0] = np.minimum(d2[:, 0], ((q[:, 0] - p) ** 2).sum(-1))  # all zero-length: seg 0
+    kk = np.argmin(d2, 1)
+    ar = np.arange(len(rows_a))
+    # arc length along the chain from the agent's projection
+    seg = np.sqrt(den)
+    cum = np.concatenate([np.zeros((len(ar), 1)), np.cumsum(seg, 1)], 1)  # at vertices
+    s_p = cum[ar, kk] + u[ar, kk] * seg[ar, kk]
+    arc_v = cum - s_p[:, None]  # vertices' arc from the projection (negative: behind)
+    total = np.minimum(arc_v[:, -1], cfg.yield_extend)
+    spacing = cfg.yield_extend_spacing
+    R = int(np.ceil(cfg.yield_extend / spacing)) + 1
+    qa = spacing * np.arange(1, R + 1)[None, :].repeat(len(ar), 0)
+    # the points every spacing metres up to total, then total itself (as _resample)
+    inside = qa <= total[:, None] + 1e-9
+    nq = inside.sum(1)
+    last = np.where(nq > 0, qa[ar, np.maximum(nq - 1, 0)], -np.inf)
+    add_end = last < total - 1e-6
+    qa = np.where(inside, qa, np.inf)
+    qa[ar[add_end], nq[add_end]] = total[add_end]
+    okq = np.isfinite(qa) & (total[:, None] > 1e-6)
+    qa_c = np.where(okq, qa, 0.0)
+    # interpolate on the vertices at or after the projection
+    arc_f = np.where(np.arange(L)[None, :] > kk[:, None], arc_v, -np.inf)
+    arc_f[ar, kk] = 0.0
+    base = np.where(np.arange(L)[None, :] >= kk[:, None], arc_f, -np.inf)
+    j = np.clip((base[:, None, :] <= qa_c[:, :, None]).sum(-1) - 1, 0, L - 2)  # [m, R]
+    j = np.maximum(j, kk[:, None])
+    x0 = np.where((j == kk[:, None])[..., None], q[ar, kk][:, None, :],
+                  poly[ar[:, None], j])
+    a_lo = np.where(j == kk[:, None], 0.0, arc_v[ar[:, None], j])
+    x1 = poly[ar[:, None], j + 1]
+    a_hi = arc_v[ar[:, None], j + 1]
+    w = np.clip((qa_c - a_lo) / np.maximum(a_hi - a_lo, 1e-12), 0, 1)[..., None]
+    ext = x0 + w * (x1 - x0)
+    v = np.maximum(speed[a, st].astype(np.float64), cfg.yield_extend_speed)
+    tt = st[:, None] + (qa_c / v[:, None] / dt if forward else -qa_c / v[:, None] / dt)
+    E = int(okq.sum(1).max())
     P = np.zeros((n, E, 2), np.float32)
     Tt = np.zeros((n, E))
     ok = np.zeros((n, E), bool)
-    for k, x in enumerate(out_p):
-        if x is None or len(x[0]) == 0:
+    cnt = okq.sum(1)
+    for r, k in enumerate(rows):
+        c = int(cnt[r])
+        if c == 0:
             continue
-        L = len(x[0])
-        sl = slice(0, L) if forward else slice(E - L, E)
-        P[k, sl] = x[0]
-        Tt[k, sl] = x[1]
-        ok[k, sl] = True
+        if forward:
+            P[k, :c], Tt[k, :c], ok[k, :c] = ext[r, :c], tt[r, :c], True
+        else:  # far to near, right-aligned
+            P[k, E - c:], Tt[k, E - c:], ok[k, E - c:] = ext[r, :c][::-1], tt[r, :c][::-1], True
     return P, Tt, ok
 
 
 def _yield(ch: _Chunk, cfg: SyntheticConfig, pairs, speed: np.ndarray, lane=None,
-           debug: dict | None = None):
+           debug: dict | None = None, heading: np.ndarray | None = None):
     """Yield segments: the target reaches the area where its path meets the other's more
     than ``yield_time_gap`` after the other, slowing on its approach. Paths are the window
     trajectories at ``yield_time_step``, extended along the lane graph in junctions."""
     i, j = pairs
     T, t0, dt = ch.T, ch.t0, ch.dt
+    if heading is None:
+        heading = np.degrees(ch.scene_heading)
     k = max(1, int(round(cfg.yield_time_step / dt)))
     idx = np.arange(0, T, k)
     if idx[-1] != T - 1:
@@ -1314,8 +1403,8 @@ def _yield(ch: _Chunk, cfg: SyntheticConfig, pairs, speed: np.ndarray, lane=None
     ui = np.unique(i)
     uj = np.unique(j)
     ua = np.union1d(ui, uj)
-    fP, fT, fO = _extensions(ch, cfg, lane, ua, True, speed)
-    bP, bT, bO = _extensions(ch, cfg, lane, uj, False, speed)
+    fP, fT, fO = _extensions(ch, cfg, lane, ua, True, speed, heading)
+    bP, bT, bO = _extensions(ch, cfg, lane, uj, False, speed, heading)
     ri = np.searchsorted(ua, i)
     rja = np.searchsorted(ua, j)
     rj = np.searchsorted(uj, j)
