@@ -60,9 +60,11 @@ def test_config_units_and_validation():
     assert cfg.fast_speed == pytest.approx(1.0 / 0.1)
     assert cfg.slow_speed == pytest.approx(0.05 / 0.1)
     assert cfg.accel == pytest.approx(0.04 / 0.1 ** 2)
-    assert cfg.turn_rate == pytest.approx(2.0 / 0.1)
-    assert syn.window_steps(cfg.turn_window, 0.1) == 5
-    assert syn.window_steps(cfg.turn_window, 0.4) == 1
+    # turns: 17 deg/s over 0.7 s windows (the paper: 2 deg/step = 20 deg/s over 5 steps),
+    # measured against SUMO (README); windows are SI, so their steps follow dt
+    assert cfg.turn_rate == pytest.approx(17.0)
+    assert syn.window_steps(cfg.turn_window, 0.1) == 7
+    assert syn.window_steps(cfg.turn_window, 0.4) == 2
     with pytest.raises(ValueError, match="fast_speed"):
         SyntheticConfig(fast_speed=-1.0)
     with pytest.raises(ValueError, match="unknown settings"):
@@ -453,11 +455,12 @@ def test_eligibility_reasons():
 
 def test_oscillating_turns_get_no_description():
     t = np.arange(T)
-    yr = np.where((t // 9) % 2 == 0, 40.0, -40.0)  # left / right every 0.9 s
+    # left / right every 1.4 s (a turn needs two turn_window = 0.7 s windows)
+    yr = np.where((t // 14) % 2 == 0, 40.0, -40.0)
     p = integrate(np.full(T, 8.0), yr, x0=(-8.0 * T0 * DT, 0.0))
     ann = annotate([make_scene([p])], return_segments=True)
     turns = [x[0] for x in ann.segments[0][0] if x[0].startswith("Turn")]
-    assert turns == ["TurnLeft", "TurnRight", "TurnLeft"]  # two reversals
+    assert turns == ["TurnRight", "TurnLeft", "TurnRight"]  # two reversals
     assert ann.reasons[0][0] == 0  # allowed by the default max_reversals = 2
     ann = annotate([make_scene([p])], SyntheticConfig(max_reversals=1))
     assert ann.reasons[0][0] == syn.REASONS.index("oscillating")

@@ -127,8 +127,9 @@ class SyntheticConfig:
     accel_window: float = 0.5
     accel_std: float = 4.0
     # -- turns (deg/s, s, deg); paper: 2 deg/step = 20 deg/s, 5 steps, std 10 deg/step
-    turn_rate: float = 20.0
-    turn_window: float = 0.5
+    turn_rate: float = 17.0  # paper: 20; with a 0.7 s window (paper: 0.5 s) so the slow
+    turn_window: float = 0.7  # turns of buses, trucks and vehicles pulling away from a
+    #   stop line (13-18 deg/s held for seconds) count; see the README for the trade
     turn_std: float = 400.0  # paper: 10 deg/step = 100 deg/s; looser because SUMO's
     #   junction polylines make the heading rate spiky (the net-angle rule guards noise)
     turn_min_angle: float = 22.0  # deg; a turn segment must change the heading this much
