@@ -148,7 +148,7 @@ def test_config_validation():
     with pytest.raises(ValueError, match="outside the vocabulary"):
         NlcapConfig(vocab_size=10)
     c = NlcapConfig.for_vocabulary(VOCAB, "ours")
-    assert (c.sentence_hidden, c.embed_dim, c.token_hidden) == (4, 4, 4)
+    assert (c.sentence_hidden, c.embed_dim, c.token_hidden) == (32, 4, 4)
     assert c.agent_token_ids == VOCAB.agent_token_ids
     assert (c.mha_heads, c.mha_head_dim, c.agent_hidden, c.agent_out) == (6, 10, 32, 32)
 

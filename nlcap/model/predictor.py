@@ -42,8 +42,8 @@ class NlcapConfig(PretrainedConfig):
     """Every setting of the predictor (saved as ``config.json``).
 
     Sizes follow the paper (DESIGN.md): agent LSTM hidden 32 / output 32, map and
-    interaction width 32, sentence generator / token embedding / token encoder 4 for the
-    synthetic vocabulary and 16 for natural, attention MLP hidden 4, dropout 0.2, MHA
+    interaction width 32, token embedding / token encoder 4 for the synthetic vocabulary
+    and 16 for natural, attention MLP hidden 4, dropout 0.2, MHA
     baseline 6 heads x 10 dims. ``pretrained_embedding_dim`` > 0 gives a (frozen) table of
     that width (e.g. GloVe 50-d) followed by a linear map to ``embed_dim``.
     ``straight_through=False`` reproduces the official code (no gradient across the
@@ -58,6 +58,9 @@ class NlcapConfig(PretrainedConfig):
     empty description then means "no words known" and its samples cover every future the
     words could pick (0 in the paper, where the decoder never reads an empty description, so
     information gain compares against an input it never saw).
+
+    Departures (README): the sentence generator's LSTM is 32 wide for the synthetic
+    vocabulary (the paper: 4) and reads the agent's current displacement beside ``h0``.
 
     Choices the paper leaves open (ours): decoder hidden 32, noise 8 per agent and sample;
     each agent sees its ``lanes_per_agent`` nearest lanes (VectorNet subgraph in its own
@@ -203,16 +206,20 @@ class NlcapConfig(PretrainedConfig):
     @classmethod
     def for_vocabulary(cls, vocab, variant: str = "ours", **overrides: Any) -> "NlcapConfig":
         """The paper's settings for ``vocab`` (anything with the Vocabulary interface) and a
-        named variant; hidden sizes 4 for synthetic, 16 for a natural vocabulary."""
+        named variant; token embedding and token encoder 4 wide for synthetic, 16 for a
+        natural vocabulary (the paper's sizes); the sentence generator's LSTM 32 for synthetic
+        (the paper: 4, which on the embedded default learns only the marginal distribution of
+        words, whatever the agent; README "Departures"), 16 for natural."""
         if variant not in VARIANTS:
             raise ValueError(f"unknown variant {variant!r}; choose from {sorted(VARIANTS)}")
         kind = getattr(vocab, "kind", "base")
         size = 16 if kind == "natural" else 4
+        gen_hidden = 16 if kind == "natural" else 32
         kw: dict[str, Any] = dict(VARIANTS[variant])
         kw.update(vocab_kind=kind, vocab_size=vocab.size, pad_id=vocab.pad_id,
                   bos_id=vocab.bos_id, eos_id=vocab.eos_id,
                   agent_token_ids=list(vocab.agent_token_ids),
-                  sentence_hidden=size, embed_dim=size, token_hidden=size)
+                  sentence_hidden=gen_hidden, embed_dim=size, token_hidden=size)
         kw.update(overrides)
         return cls(**kw)
 
@@ -346,7 +353,7 @@ class NlcapModel(PreTrainedModel):
             from ..vocab.base import Vocabulary
 
             forbid = (Vocabulary.unk_id,) if c.vocab_kind == "synthetic" else ()
-            self.sentence = SentenceGenerator(c.agent_out, c.sentence_hidden, c.noise_dim,
+            self.sentence = SentenceGenerator(c.agent_out + 2, c.sentence_hidden, c.noise_dim,
                                               c.vocab_size, c.max_tokens, c.dropout,
                                               bos_id=c.bos_id, pad_id=c.pad_id, forbid=forbid,
                                               feedback=c.sentence_feedback)
@@ -523,7 +530,10 @@ class NlcapModel(PreTrainedModel):
             # greedy: the most likely sentence, at the noise's mean (shared by all samples;
             # the decoder still draws its own noise per sample)
             zs = torch.zeros_like(z) if greedy else z
-            h0f, zf = h0.reshape(-1, h0.shape[-1]), zs.reshape(-1, c.noise_dim)
+            # the generator reads h0 and the current displacement (the decoder's v0)
+            disp = enc["last_disp"].unsqueeze(1).expand(b, n, a, 2)
+            h0f = torch.cat([h0, disp.to(h0.dtype)], dim=-1).reshape(b * n * a, -1)
+            zf = zs.reshape(-1, c.noise_dim)
             logits, ids, onehot = self.sentence.sample(
                 h0f, zf, self.gumbel_temperature, hard_grad=c.straight_through,
                 generator=generator, greedy=greedy)
