@@ -15,7 +15,9 @@ knows every agent's future exactly:
   likely sentence can do);
 - ``best_of_6``: the best of 6 other draws per agent (what ``token_recall@6`` of a model
   that sampled the labeller's distribution exactly would be);
-- ``any_word``: every word any draw used, once each, as one sentence.
+- ``any_word``: every word any draw used, once each, as one sentence;
+- ``sampled_precision``: the precision of those 6 draws against the reference (what
+  ``token_precision_sampled`` of that exact sampler would be).
 
 Recall is multiset, micro-averaged over described agents, as in ``nlcap evaluate``.
 """
@@ -72,17 +74,19 @@ def main(argv=None) -> int:
         "single": M.token_recall([list(x) for x in single], ref)[0],
         "best_of_6": M.token_recall_best_of(best, ref)[0],
         "any_word": M.token_recall(anyw, ref)[0],
+        "sampled_precision": M.token_precision([x for b in best for x in b],
+                                               [r for r, b in zip(ref, best) for _ in b])[0],
         "distinct_descriptions_per_agent": dict(sorted(n_alt.items())),
         "simulate_s": round(t_sim, 1), "seconds": round(time.perf_counter() - t, 1),
     }
     if a.json:
         print(json.dumps(res, indent=1))
     else:
-        print(f"{'oracle':12s} {'token recall':>12s}")
-        for k in ("single", "best_of_6", "any_word"):
-            print(f"{k:12s} {res[k]:12.3f}")
-        print(json.dumps({k: v for k, v in res.items()
-                          if k not in ("single", "best_of_6", "any_word")}))
+        print(f"{'oracle':17s} {'value':>6s}")
+        keys = ("single", "best_of_6", "any_word", "sampled_precision")
+        for k in keys:
+            print(f"{k:17s} {res[k]:6.3f}")
+        print(json.dumps({k: v for k, v in res.items() if k not in keys}))
     return 0
 
 
