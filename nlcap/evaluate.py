@@ -5,7 +5,9 @@ agents (focal first, up to 4) that are valid at t = 0; horizons 1 s and 3 s (ste
 ``round(1 / dt) - 1`` and ``round(3 / dt) - 1`` of the future, clipped to its length);
 ``independent`` minima by default, ``argoverse`` reported beside it. Entropy is conditional on
 the most likely (argmax) description for language models; information gain is the entropy
-with an all-``<pad>`` description minus that, in bits. Token recall (multiset, micro-averaged
+with an all-``<pad>`` description minus that, in bits; ``entropy_joint`` and
+``info_gain_joint_bits`` use instead the N joint samples, each decoded from its own sampled
+sentence (the paper's evaluation samples that way). Token recall (multiset, micro-averaged
 over agents with a reference): ``token_recall`` of the most likely sentence, and
 ``token_recall@N`` of the best of the N sampled sentences per agent (the min-of-N convention
 applied to words), each beside its precision (``token_precision``; over all N samples,
@@ -70,7 +72,7 @@ def evaluate(ds: SceneDataset, model=None, *, split: str = "test", seed: int = 0
     if model is not None:
         model.eval()
     per: dict[str, list] = {k: [] for k in ("ade1i", "fde1i", "ade3i", "fde3i", "ade1a", "fde1a",
-                                            "ade3a", "fde3a", "ent", "ent_paper", "ent_pad",
+                                            "ade3a", "fde3a", "ent", "ent_paper", "ent_pad", "ent_joint",
                                             "nll")}
     gen_words: list[list[str]] = []
     gen_samples: list[list[list[str]]] = []
@@ -106,6 +108,8 @@ def evaluate(ds: SceneDataset, model=None, *, split: str = "test", seed: int = 0
             sel_pred = cond.trajectories.numpy()
             e_pad = M.sample_entropy(pad.trajectories.numpy(), hz["3s"], entropy_mode)
             per["ent_pad"].append(e_pad[am])
+            # the N joint samples, each decoded from its own sampled sentence
+            per["ent_joint"].append(M.sample_entropy(pred, hz["3s"], entropy_mode)[am])
         if sel_pred.shape[2] >= 2:
             per["ent"].append(M.sample_entropy(sel_pred, hz["3s"], entropy_mode)[am])
             per["ent_paper"].append(M.sample_entropy(sel_pred, hz["3s"], "paper", rng)[am])
@@ -144,6 +148,8 @@ def evaluate(ds: SceneDataset, model=None, *, split: str = "test", seed: int = 0
         res["kde_nll"] = M.nanmean_count(cat["nll"])[0]
     if lang and cat["ent_pad"].size:
         res["info_gain_bits"] = M.info_gain_bits(cat["ent_pad"], cat["ent"])
+        res["entropy_joint"] = M.nanmean_count(cat["ent_joint"])[0]
+        res["info_gain_joint_bits"] = M.info_gain_bits(cat["ent_pad"], cat["ent_joint"])
     if lang and ref_words:
         res["token_recall"], res["token_recall_tokens"] = M.token_recall(gen_words, ref_words)
         res["token_recall_mode"] = "multiset"

@@ -58,7 +58,8 @@ def test_language_model_trains_and_evaluates(tiny, tmp_path):
     res = evaluate_run(str(tmp_path / "ours"), ds, split="all")
     assert res["model"] == "ours" and res["convention"] == "independent"
     assert res["horizon_steps"] == {"1s": 9, "3s": 11}
-    for k in ("minADE@1s", "minFDE@3s", "entropy", "kde_nll", "info_gain_bits"):
+    for k in ("minADE@1s", "minFDE@3s", "entropy", "kde_nll", "info_gain_bits",
+              "entropy_joint", "info_gain_joint_bits"):
         assert np.isfinite(res[k]), k
     assert res["entropy_units"] == "nats"
     # determinism for a seed
