@@ -193,7 +193,8 @@ def cmd_demo(a: argparse.Namespace) -> int:
     test = split_indices(ds)["test"]
     jt = [i for i in test if kinds[i] == "junction"] or test
     i = jt[0]
-    step(9, f"sample sentences and trajectories for test scene {i} -> {out / 'sample.png'}")
+    step(9, f"sample sentences and trajectories for test scene {i} -> "
+            f"{out / 'sample_synthetic.png'}, {out / 'sample_natural.png'}")
     for r, name in ((run, "synthetic"), (run_nat, "natural")):
         print(f"{name} vocabulary:")
         _ok(nlcap(["sample", str(r), "--data", str(data), "--index", str(i), "-n", "6",
