@@ -14,6 +14,8 @@ breakdown. One torch thread (the CLI's default).
 
 from __future__ import annotations
 
+import contextlib
+import io
 import tempfile
 import time
 from pathlib import Path
@@ -32,9 +34,10 @@ def run(quick: bool) -> dict[str, float]:
     n = 500 if quick else 3000
     with tempfile.TemporaryDirectory() as tmp:
         d = Path(tmp) / "sumo"
-        assert nlcap(["simulate", "--scenes", str(n), "--seed", "3", "--workers", "2",
-                      "--out", str(d), "--no-progress", "--json"]) == 0
-        assert nlcap(["annotate", str(d), "--seed", "3"]) == 0
+        with contextlib.redirect_stdout(io.StringIO()):  # keep the bench's own output clean
+            assert nlcap(["simulate", "--scenes", str(n), "--seed", "3", "--workers", "2",
+                          "--out", str(d), "--no-progress"]) == 0
+            assert nlcap(["annotate", str(d), "--seed", "3"]) == 0
         ds = load_scenes(d)
         torch.manual_seed(0)
         model = NlcapModel.for_vocabulary(SyntheticVocabulary(), "ours").eval()
