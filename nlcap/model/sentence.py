@@ -96,7 +96,6 @@ class SentenceGenerator(nn.Module):
                  pad_id: int = 0, forbid: tuple[int, ...] = (), feedback: bool = True):
         super().__init__()
         self.max_tokens = max_tokens
-        self.vocab_size = vocab_size
         self.feedback = bool(feedback)
         self.embed_in = nn.Linear(in_dim, hidden)
         self.token_in = nn.Embedding(vocab_size, hidden) if self.feedback else None
