@@ -143,8 +143,11 @@ def _table_row(name: str, cfg_dict: dict, data: str, seed: int, threads: int | N
     _quiet_transformers()
     cfg = TrainConfig(**cfg_dict)
     out = Path(cfg.out)
-    train(cfg, resume=out.exists())
-    return evaluate_run(str(out), open_dataset(data), seed=seed)
+    try:
+        train(cfg, resume=out.exists())
+        return evaluate_run(str(out), open_dataset(data), seed=seed)
+    except (ValueError, FileExistsError, FileNotFoundError) as e:
+        raise ValueError(f"row {name} ({out}): {e}") from None
 
 
 def cmd_table(a: argparse.Namespace) -> int:
@@ -190,7 +193,7 @@ def cmd_table(a: argparse.Namespace) -> int:
                 for name, f in futs.items():
                     results[name] = f.result()
                     print(f"done {name}", file=sys.stderr)
-    except (ValueError, FileExistsError, FileNotFoundError) as e:
+    except ValueError as e:
         raise CommandError(f"table: {e}") from None
     rows += [results[name] for name, _ in TABLE_ROWS]
     if a.json:
