@@ -95,26 +95,34 @@ def nanmean_count(x: np.ndarray) -> tuple[float, int]:
 
 
 # ----------------------------------------------------------------------------- language
+def _recall_hits(p: Sequence[str], r: Sequence[str], mode: str) -> tuple[int, int]:
+    """(reference tokens that ``p`` holds, reference tokens) for one agent."""
+    if mode == "set":
+        rs = set(r)
+        return len(set(p) & rs), len(rs)
+    cp, cr = Counter(p), Counter(r)
+    return sum(min(n, cp[w]) for w, n in cr.items()), sum(cr.values())
+
+
+def _check_mode(mode: str) -> None:
+    if mode not in ("multiset", "set"):
+        raise ValueError(f"mode must be 'multiset' or 'set', got {mode!r}")
+
+
 def token_recall(pred: Sequence[Sequence[str]], ref: Sequence[Sequence[str]],
                  mode: str = "multiset") -> tuple[float, int]:
     """Micro-averaged recall of reference tokens in predictions; returns (recall, n_ref_tokens).
 
     Agents with an empty reference contribute nothing. Specials must already be stripped.
     """
-    if mode not in ("multiset", "set"):
-        raise ValueError(f"mode must be 'multiset' or 'set', got {mode!r}")
+    _check_mode(mode)
     if len(pred) != len(ref):
         raise ValueError(f"{len(pred)} predictions for {len(ref)} references")
     hit = total = 0
     for p, r in zip(pred, ref):
-        if mode == "set":
-            p, r = set(p), set(r)
-            hit += len(p & r)
-            total += len(r)
-        else:
-            cp, cr = Counter(p), Counter(r)
-            hit += sum(min(n, cp[w]) for w, n in cr.items())
-            total += sum(cr.values())
+        h, n = _recall_hits(p, r, mode)
+        hit += h
+        total += n
     return (hit / total if total else float("nan")), total
 
 
@@ -146,16 +154,15 @@ def token_recall_best_of(preds: Sequence[Sequence[Sequence[str]]], ref: Sequence
     ``preds[i]`` holds agent i's N sampled descriptions. With N = 1 this is
     :func:`token_recall`. Returns (recall, n_ref_tokens).
     """
+    _check_mode(mode)
     if len(preds) != len(ref):
         raise ValueError(f"{len(preds)} predictions for {len(ref)} references")
     hit = total = 0
     for samples, r in zip(preds, ref):
         if not samples:
             raise ValueError("an agent with no sampled description")
-        best = max(token_recall([p], [r], mode)[0] if r else 0.0 for p in samples)
-        n = len(set(r)) if mode == "set" else len(r)
-        hit += round(best * n)
-        total += n
+        hit += max(_recall_hits(p, r, mode)[0] for p in samples)
+        total += _recall_hits((), r, mode)[1]
     return (hit / total if total else float("nan")), total
 
 
