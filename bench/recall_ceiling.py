@@ -1,6 +1,7 @@
 """How much token recall the synthetic labeller leaves to a model that knew the future.
 
     python bench/recall_ceiling.py [--quick] [--json] [--scenes N] [--seed S] [--data DIR]
+                                   [--chain {paper,families}]
 
 The paper's description chain picks one segment at random among those that start together
 (e.g. ``MoveFast`` or ``LaneKeep`` when both span the whole future) and skips the ones that
@@ -19,6 +20,10 @@ knows every agent's future exactly:
 - ``sampled_precision``: the precision of those 6 draws against the reference (what
   ``token_precision_sampled`` of that exact sampler would be).
 
+``--chain families`` scores the labeller's other chain (``SyntheticConfig(chain="families")``:
+one chain per word family, concurrent words all kept), whose references are deterministic
+but for rare ties within a family.
+
 Recall is multiset, micro-averaged over described agents, as in ``nlcap evaluate``.
 """
 
@@ -33,7 +38,7 @@ from collections import Counter
 
 def main(argv=None) -> int:
     from nlcap import metrics as M
-    from nlcap.annotation.synthetic import describe
+    from nlcap.annotation.synthetic import CHAINS, SyntheticConfig, describe
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="300 scenes")
@@ -42,6 +47,7 @@ def main(argv=None) -> int:
     ap.add_argument("--seed", type=int, default=0, help="simulation seed (default 0)")
     ap.add_argument("--draws", type=int, default=7, help="other labeller seeds (default 7)")
     ap.add_argument("--data", default="", help="read a simulated dataset instead")
+    ap.add_argument("--chain", choices=CHAINS, default="paper", help="the labeller's chain")
     a = ap.parse_args(argv)
     if a.draws < 6:
         ap.error("--draws must be at least 6 (best of 6)")
@@ -56,7 +62,8 @@ def main(argv=None) -> int:
         n = a.scenes or (300 if a.quick else 1500)
         scenes = list(simulate(SimConfig(scenes=n, seed=a.seed, workers=2)))
     t_sim = time.perf_counter() - t
-    runs = [describe(scenes, seed=s) for s in range(a.draws + 1)]
+    cfg = SyntheticConfig(chain=a.chain)
+    runs = [describe(scenes, cfg, seed=s) for s in range(a.draws + 1)]
     ref, single, best, anyw = [], [], [], []
     n_alt: Counter = Counter()
     for si in range(len(scenes)):
@@ -70,7 +77,7 @@ def main(argv=None) -> int:
             anyw.append(sorted({w for alt in alts for w in alt}))
             n_alt[len({tuple(x) for x in [r0] + alts})] += 1
     res = {
-        "scenes": len(scenes), "described_agents": len(ref),
+        "chain": a.chain, "scenes": len(scenes), "described_agents": len(ref),
         "single": M.token_recall([list(x) for x in single], ref)[0],
         "best_of_6": M.token_recall_best_of(best, ref)[0],
         "any_word": M.token_recall(anyw, ref)[0],

@@ -569,3 +569,36 @@ def test_real_samples(name, sub, capsys):
     assert st["with_description"] > 0
     assert all(m for m in ann.has_map)  # these samples carry lanes
     assert st["token_counts"]["LaneKeep"] > 0
+
+
+def test_families_chain_keeps_concurrent_words_in_order_and_capped():
+    from nlcap.annotation.synthetic import FAMILIES
+
+    sc = many_scenes(30, seed=1)
+    paper = annotate(sc, SyntheticConfig(), seed=0, return_segments=True)
+    fam = describe(sc, SyntheticConfig(chain="families"), seed=0)
+    family_of = {t: f for f, toks in enumerate(FAMILIES) for t in toks}
+    longer = 0
+    for s, descs in enumerate(fam):
+        for a, toks in enumerate(descs):
+            words = [t for t in toks if not t.startswith("Agent#")]
+            assert len(toks) <= 8
+            # every family with a segment after t = 0 has a word, where the cap allows
+            # (interaction segments may name agents outside the selection: not checked)
+            segs = [x for x in paper.segments[s][a]
+                    if family_of[x[0]] != 4 and x[2] > sc[s].n_past - 1]
+            if toks and len(segs) + 2 <= 8:
+                assert {family_of[w] for w in words} >= {family_of[x[0]] for x in segs}
+            longer += len(toks) > len(paper.descriptions[s][a])
+            for k, t in enumerate(toks):
+                if t.startswith("Agent#"):
+                    assert k > 0 and toks[k - 1] in ("Follow", "Yield")
+    assert longer > 0  # concurrent words are kept where the paper's chain drops them
+    # the same seed, the same words; the cap stops at the first word that does not fit
+    assert describe(sc, SyntheticConfig(chain="families"), seed=0) == fam
+    capped = describe(sc, SyntheticConfig(chain="families", max_tokens=3), seed=0)
+    for d3, d8 in zip(capped, fam):
+        for t3, t8 in zip(d3, d8):
+            assert len(t3) <= 3 and t8[:len(t3)] == t3
+    with pytest.raises(ValueError, match="chain"):
+        SyntheticConfig(chain="all")

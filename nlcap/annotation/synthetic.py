@@ -5,7 +5,11 @@ Every filter labels each step of an agent's window; runs of one label become *se
 ``n_past - 1``) are dropped and their starts clipped to t = 0. The description is a greedy,
 non-overlapping chain: segments are taken in order of start, a segment that overlaps the
 last chosen one is skipped, and among segments starting together one is chosen at random
-(seeded), which imitates selective human descriptions. At most ``max_tokens`` content
+(seeded), which imitates selective human descriptions. With ``chain="families"`` there is
+one such chain per word family (speed, acceleration, turn, lane, interaction) and they are
+merged in order of start, so concurrent words are all kept and the reference no longer
+depends on a coin flip (``bench/recall_ceiling.py`` measures what that does to the token
+recall an oracle can reach). At most ``max_tokens`` content
 tokens (``Follow Agent#2`` counts two). The stored layout for a model is M = 10 slots,
 ``<bos>``, up to 8 content tokens, ``<eos>``, then ``<pad>`` (see :func:`description_ids`).
 
@@ -102,6 +106,15 @@ TOK = {t: i for i, t in enumerate(SEGMENT_TOKENS) if t}
 OPPOSITES = (("TurnLeft", "TurnRight"), ("SpeedUp", "SlowDown"),
              ("LaneChangeLeft", "LaneChangeRight"))
 LANE_TOKENS = ("LaneKeep", "LaneChangeLeft", "LaneChangeRight")
+#: Word families for ``SyntheticConfig(chain="families")``: one label per step within a
+#: family (except interaction, where Follow and Yield may overlap), in tie order.
+FAMILIES = (("MoveFast", "MoveSlow", "Stop"), ("SpeedUp", "SlowDown"), ("TurnLeft", "TurnRight"),
+            LANE_TOKENS, ("Follow", "Yield"))
+CHAINS = ("paper", "families")
+_FAMILY_OF = np.zeros(len(SEGMENT_TOKENS), np.int64)
+for _f, _toks in enumerate(FAMILIES):
+    for _t in _toks:
+        _FAMILY_OF[TOK[_t]] = _f
 
 #: Reasons an agent gets no description (index = code).
 REASONS = ("described", "too_short", "not_at_t0", "static", "oscillating", "no_tokens")
@@ -167,6 +180,10 @@ class SyntheticConfig:
     yield_lane_heading: float = 45.0  # deg; an extension starts on a lane running within
     #   this of the agent's heading (inside junctions the nearest lane often does not)
     # -- the description
+    chain: str = "paper"  # "paper": one greedy non-overlapping chain over all segments
+    #   (concurrent segments: one is kept, chosen at random); "families": one such chain per
+    #   word family (speed, acceleration, turn, lane, interaction), merged in order of start
+    #   (ties: that family order), so concurrent words are all kept (see FAMILIES)
     max_tokens: int = 8  # content tokens (M = max_tokens + 2 slots with <bos>, <eos>)
     max_agents: int = 4  # agents a description can refer to (select_agents)
     chunk_scenes: int = 2048  # scenes per vectorised chunk (bounds memory)
@@ -185,6 +202,8 @@ class SyntheticConfig:
             raise ValueError("SyntheticConfig: max_tokens, max_agents, chunk_scenes must be >= 1")
         if not 0 <= self.min_valid_fraction <= 1:
             raise ValueError("SyntheticConfig.min_valid_fraction must be in [0, 1]")
+        if self.chain not in CHAINS:
+            raise ValueError(f"SyntheticConfig.chain must be one of {CHAINS}, got {self.chain!r}")
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
@@ -695,30 +714,30 @@ def _annotate_chunk(scenes: list[Scene], cfg: SyntheticConfig, seed: int, want_s
                           + S.astype(np.uint64) * np.uint64(1000003)
                           + TK.astype(np.uint64) * np.uint64(7919)
                           + (ref_slot + 1).astype(np.uint64) * np.uint64(131)))
-    order = np.lexsort((h, S, A))
-    A, S, E, TK, ref_slot = A[order], S[order], E[order], TK[order], ref_slot[order]
     words = np.where(ref_slot >= 0, 2, 1)
-    chosen = np.zeros(len(A), bool)
-    alive = np.ones(len(A), bool)
-    last_end = np.full(N, -1, np.int64)
-    count = np.zeros(N, np.int64)
-    for _ in range(cfg.max_tokens):
-        cand = alive & (S > last_end[A])
-        ci = np.nonzero(cand)[0]
-        if len(ci) == 0:
-            break
-        ac = A[ci]
-        first = ci[np.concatenate([[True], ac[1:] != ac[:-1]])]
-        fa = A[first]
-        fits = count[fa] + words[first] <= cfg.max_tokens
-        take = first[fits]
-        chosen[take] = True
-        last_end[A[take]] = E[take]
-        count[A[take]] += words[take]
-        # an agent whose next token does not fit is full: stop its chain
-        full_agents = fa[~fits]
-        last_end[full_agents] = T + 1
-        alive[first] = False
+    if cfg.chain == "families":
+        fam = _FAMILY_OF[TK]
+        group = A.astype(np.int64) * len(FAMILIES) + fam
+        order = np.lexsort((h, S, group))
+        A, S, E, TK, ref_slot, words, group, fam = (x[order] for x in (
+            A, S, E, TK, ref_slot, words, group, fam))
+        chosen = _greedy_chain(group, S, E, words, len(A) + 1, N * len(FAMILIES), None, T)
+        # merge the family chains in order of start (ties: family order), then cap
+        ci = np.nonzero(chosen)[0]
+        ci = ci[np.lexsort((fam[ci], S[ci], A[ci]))]
+        A, S, E, TK, ref_slot, words = (x[ci] for x in (A, S, E, TK, ref_slot, words))
+        cum = np.cumsum(words)
+        first = np.searchsorted(A, A, side="left")  # each agent's first row
+        used = cum - cum[first] + words[first]  # the agent's words so far, this one included
+        # an agent whose next token does not fit is full: that one and all later ones go
+        first_over = np.full(N, len(A), np.int64)
+        over = np.nonzero(used > cfg.max_tokens)[0]
+        np.minimum.at(first_over, A[over], over)
+        chosen = np.arange(len(A)) < first_over[A]
+    else:
+        order = np.lexsort((h, S, A))
+        A, S, E, TK, ref_slot, words = (x[order] for x in (A, S, E, TK, ref_slot, words))
+        chosen = _greedy_chain(A, S, E, words, cfg.max_tokens, N, cfg.max_tokens, T)
 
     ci = np.nonzero(chosen)[0]
     no_tok = elig2 & (np.bincount(A[ci], minlength=N) == 0)
@@ -736,6 +755,33 @@ def _annotate_chunk(scenes: list[Scene], cfg: SyntheticConfig, seed: int, want_s
     reasons_l = reason.tolist()
     reasons = [reasons_l[off[i]: off[i + 1]] for i in range(len(scenes))]
     return desc, reasons, segments_out
+
+
+def _greedy_chain(G, S, E, words, rounds: int, n_groups: int, cap: int | None, T: int
+                  ) -> np.ndarray:
+    """The paper's chain within each group (rows sorted by group, start, tie hash): take
+    the first segment, then repeatedly the first one starting after the last chosen one
+    ends. With ``cap``, a group stops at the first segment whose words do not fit."""
+    chosen = np.zeros(len(G), bool)
+    alive = np.ones(len(G), bool)
+    last_end = np.full(n_groups, -1, np.int64)
+    count = np.zeros(n_groups, np.int64)
+    for _ in range(rounds):
+        cand = alive & (S > last_end[G])
+        ci = np.nonzero(cand)[0]
+        if len(ci) == 0:
+            break
+        gc = G[ci]
+        first = ci[np.concatenate([[True], gc[1:] != gc[:-1]])]
+        fg = G[first]
+        fits = (count[fg] + words[first] <= cap) if cap is not None else np.ones(len(first), bool)
+        take = first[fits]
+        chosen[take] = True
+        last_end[G[take]] = E[take]
+        count[G[take]] += words[take]
+        last_end[fg[~fits]] = T + 1  # a full group's chain stops
+        alive[first] = False
+    return chosen
 
 
 def _segments_lists(ch: _Chunk, A, S, E, TK, R):
