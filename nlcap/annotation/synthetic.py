@@ -890,7 +890,7 @@ def _lanes(ch: _Chunk, cfg: SyntheticConfig, elig: np.ndarray, heading: np.ndarr
     col = np.arange(len(g_agent)) - np.repeat(np.cumsum(cnt) - cnt, cnt)
     colg = np.full((na, K), -1, np.int64)
     colg[g_agent, col] = g_lane
-    id_maps: dict[int, dict[str, int]] = {}  # per scene: lane id -> chunk lane index
+    graph = _LaneGraph(scenes, lanes, lane_scene, nl)
     lab = np.zeros((na, Tl), np.int8)
     last_in = np.full((na, K), -1, np.int64)
     final = np.zeros((na, K), bool)
@@ -914,15 +914,13 @@ def _lanes(ch: _Chunk, cfg: SyntheticConfig, elig: np.ndarray, heading: np.ndarr
             S3 = np.zeros((len(sub), Tl, kk), np.float32)
             S3[pos_in, :, col[pick]] = Sd[pick]
         r = _lane_block(ch, cfg, D3, S3, colg[sub, :kk], is_int, V[sub],
-                        links[ch.scene_of[ag[sub]]], scenes, lanes, lane_scene, id_maps,
-                        links, w, t0 - lo)
+                        links[ch.scene_of[ag[sub]]], graph, w, t0 - lo)
         lab[sub], last_in[sub, :kk], final[sub, :kk], g2[sub] = r
     full = np.zeros((len(ch.scene_of), T - t0), np.int8)
     full[ag] = lab[:, t0 - lo:]
     # successors (depth <= 2) of the lanes of the agent's last valid step, padded [na, S]
     fa, fc = np.nonzero(final)
-    so = _successors(scenes, lanes, lane_scene, np.unique(colg[fa, fc]), id_maps,
-                     cfg.follow_successor_depth)
+    so = _successors(graph, np.unique(colg[fa, fc]), cfg.follow_successor_depth)
     lists = [so.get(g, []) for g in colg[fa, fc].tolist()]
     ns = np.fromiter((len(x) for x in lists), np.int64, len(lists))
     per_agent = np.bincount(fa, weights=ns, minlength=na).astype(np.int64)
@@ -941,12 +939,12 @@ def _lanes(ch: _Chunk, cfg: SyntheticConfig, elig: np.ndarray, heading: np.ndarr
     return {"label": full, "row": row, "colg": colg, "last_in": last_in, "final": final,
             "near2": g2, "succ_pad": succ_pad, "n_lanes": len(lanes), "lanes": lanes,
             "lane_scene": lane_scene, "pts": pts, "pt_off": np.concatenate([[0], np.cumsum(npts)]),
-            "is_int": is_int, "id_maps": id_maps, "lo": lo, "near_first": near_first,
+            "is_int": is_int, "graph": graph, "lo": lo, "near_first": near_first,
             "seg_a": sa, "seg_b": sb, "seg_lane": seg_lane, "seg_scene": seg_scene}
 
 
-def _lane_block(ch, cfg, D3, S3, colg, is_int, V, has_links, scenes, lanes, lane_scene,
-                id_maps, links, w: int, f0: int):
+def _lane_block(ch, cfg, D3, S3, colg, is_int, V, has_links, graph: _LaneGraph, w: int,
+                f0: int):
     """Lane labels of a block of agents. ``D3 [n, Tl, K]`` distances to the agents' lane
     columns ``colg [n, K]``; ``f0``: index of t = 0 in the steps. Returns (labels [n, Tl] before
     the skip fill-in is applied to, last_in [n, K], final [n, K], two nearest lanes [n, Tl, 2])."""
@@ -975,9 +973,8 @@ def _lane_block(ch, cfg, D3, S3, colg, is_int, V, has_links, scenes, lanes, lane
     chr_ = np.zeros((n, Tl), bool)
     if need.any():
         involved = ((before | after) & need[..., None]).any(1)  # [n, K]
-        rel = _lane_relations(scenes, lanes, lane_scene,
-                              np.unique(colg[involved & (colg >= 0)]), id_maps, links)
-        big_l = np.int64(len(lanes) + 1)
+        rel = _lane_relations(graph, np.unique(colg[involved & (colg >= 0)]))
+        big_l = np.int64(len(graph.lanes) + 1)
         valid_q = involved[:, :, None] & involved[:, None, :] & ~np.eye(K, dtype=bool)[None]
         qa, qk, qk2 = np.nonzero(valid_q)
         bits = np.zeros(len(qa), np.int8)
@@ -1024,8 +1021,7 @@ def _lane_block(ch, cfg, D3, S3, colg, is_int, V, has_links, scenes, lanes, lane
     lab[~V] = 0
     lab = _ffill_skips(lab)
     if cfg.lane_change_end_offset > 0 and K >= 2:
-        _lane_change_at_end(cfg, lab, D3, colg, V, w, scenes, lanes, lane_scene, id_maps,
-                            links)
+        _lane_change_at_end(cfg, lab, D3, colg, V, w, graph)
     # for Follow: the last future step each column is in the closest set, the lanes of the
     # agent's last valid step, and per step its two closest lanes
     fut = in_set[:, f0:] & ~far[:, f0:, None]
@@ -1050,7 +1046,7 @@ def _lane_block(ch, cfg, D3, S3, colg, is_int, V, has_links, scenes, lanes, lane
     return lab, last_in, final, g2
 
 
-def _lane_change_at_end(cfg, lab, D3, colg, V, w, scenes, lanes, lane_scene, id_maps, links):
+def _lane_change_at_end(cfg, lab, D3, colg, V, w, graph: _LaneGraph):
     """A lane change under way where the trajectory ends: at the last valid step the agent is
     ``lane_change_end_offset`` or more off its nearest lane's centreline, has moved away from
     it and toward the second nearest over the last window, and that lane is the nearest's
@@ -1073,10 +1069,10 @@ def _lane_change_at_end(cfg, lab, D3, colg, V, w, scenes, lanes, lane_scene, id_
         return
     g1, g2 = colg[ar, k1], colg[ar, k2]
     cand &= (g1 >= 0) & (g2 >= 0)
-    rel = _lane_relations(scenes, lanes, lane_scene, np.unique(g1[cand]), id_maps, links)
+    rel = _lane_relations(graph, np.unique(g1[cand]))
     if not len(rel["keys"]):
         return
-    q = g1 * np.int64(len(lanes) + 1) + g2
+    q = g1 * np.int64(len(graph.lanes) + 1) + g2
     pos_ = np.minimum(np.searchsorted(rel["keys"], q), len(rel["keys"]) - 1)
     bits = np.where(cand & (rel["keys"][pos_] == q), rel["bits"][pos_], 0)
     left, right = (bits & 2) > 0, (bits & 4) > 0
@@ -1084,63 +1080,93 @@ def _lane_change_at_end(cfg, lab, D3, colg, V, w, scenes, lanes, lane_scene, id_
     lab[ar[right & ~left], lv[right & ~left]] = TOK["LaneChangeRight"]
 
 
-def _id_map(scenes, si: int, base: int, id_maps: dict[int, dict[str, int]]) -> dict[str, int]:
-    m = id_maps.get(si)
-    if m is None:
-        m = {ln.id: base + k for k, ln in enumerate(scenes[si].lanes)}
-        id_maps[si] = m
-    return m
+class _LaneGraph:
+    """The chunk's lane graph, resolved lazily per lane (only lanes the filters touch):
+    successors / predecessors / left / right neighbours as chunk lane indices, through the
+    lane's own scene (ids the scene does not hold are left out). Each lane's links are looked
+    up once, however many filters ask."""
+
+    def __init__(self, scenes, lanes, lane_scene: np.ndarray, n_lanes: np.ndarray):
+        self.scenes, self.lanes = scenes, lanes
+        self.ls = lane_scene.tolist()
+        self.off = np.concatenate([[0], np.cumsum(n_lanes)]).tolist()
+        self.id_maps: dict[int, dict[str, int]] = {}
+        self._succ: dict[int, list[int]] = {}
+        self._pred: dict[int, list[int]] = {}
+        self._side: dict[int, tuple[int, int]] = {}
+
+    def id_map(self, si: int) -> dict[str, int]:
+        m = self.id_maps.get(si)
+        if m is None:
+            base = self.off[si]
+            m = {ln.id: base + k for k, ln in enumerate(self.scenes[si].lanes)}
+            self.id_maps[si] = m
+        return m
+
+    def succ(self, g: int) -> list[int]:
+        r = self._succ.get(g)
+        if r is None:
+            m = self.id_map(self.ls[g])
+            r = self._succ[g] = [m[x] for x in self.lanes[g].successors if x in m]
+        return r
+
+    def pred(self, g: int) -> list[int]:
+        r = self._pred.get(g)
+        if r is None:
+            m = self.id_map(self.ls[g])
+            r = self._pred[g] = [m[x] for x in self.lanes[g].predecessors if x in m]
+        return r
+
+    def sides(self, g: int) -> tuple[int, int]:
+        """(left, right) neighbour of lane ``g``, -1 for none."""
+        r = self._side.get(g)
+        if r is None:
+            m = self.id_map(self.ls[g])
+            ln = self.lanes[g]
+            lft, rgt = ln.left_neighbor, ln.right_neighbor
+            r = self._side[g] = (m[lft] if lft is not None and lft in m else -1,
+                                 m[rgt] if rgt is not None and rgt in m else -1)
+        return r
 
 
-def _successors(scenes, lanes, lane_scene, used: np.ndarray,
-                id_maps: dict[int, dict[str, int]], depth: int = 2) -> dict[int, list[int]]:
+def _successors(graph: _LaneGraph, used: np.ndarray, depth: int = 2) -> dict[int, list[int]]:
     """Per lane in ``used``: its successors of depth <= ``depth`` (chunk lane indices)."""
-    off = np.concatenate([[0], np.cumsum([len(s.lanes) for s in scenes])]).tolist()
-    ls = lane_scene.tolist()
+    succ = graph.succ
     out: dict[int, list[int]] = {}
     for g in used.tolist():
-        si = ls[g]
-        m = _id_map(scenes, si, off[si], id_maps)
         front = [g]
         acc: list[int] = []
         for _ in range(depth):
-            front = [m[x] for h in front for x in lanes[h].successors if x in m]
+            front = [x for h in front for x in succ(h)]
             acc += front
         out[g] = acc
     return out
 
 
-def _lane_relations(scenes, lanes, lane_scene, used: np.ndarray,
-                    id_maps: dict[int, dict[str, int]], links: np.ndarray) -> dict[str, Any]:
+def _lane_relations(graph: _LaneGraph, used: np.ndarray) -> dict[str, Any]:
     """Relations among the ``used`` lanes, as sorted keys ``g * (L + 1) + h``: continuation
     (successor / predecessor chains of depth <= 2, symmetric), left / right neighbour (of a
-    lane or of its direct continuation); ``succ_of``: per used lane its successors of depth
-    <= 2 (dict); and per scene whether any lane has a neighbour link."""
-    L = len(lanes)
-    bigl = L + 1
-    off = np.concatenate([[0], np.cumsum([len(s.lanes) for s in scenes])]).tolist()
+    lane or of its direct continuation)."""
+    bigl = len(graph.lanes) + 1
     cont: list[int] = []
     left: list[int] = []
     right: list[int] = []
-    ls = lane_scene.tolist()
+    succ, pred, sides = graph.succ, graph.pred, graph.sides
     for g in used.tolist():
-        si = ls[g]
-        m = _id_map(scenes, si, off[si], id_maps)
-        ln = lanes[g]
-        s1 = [m[x] for x in ln.successors if x in m]
-        p1 = [m[x] for x in ln.predecessors if x in m]
-        s2 = [m[x] for h in s1 for x in lanes[h].successors if x in m]
-        p2 = [m[x] for h in p1 for x in lanes[h].predecessors if x in m]
+        s1 = succ(g)
+        p1 = pred(g)
+        s2 = [x for h in s1 for x in succ(h)]
+        p2 = [x for h in p1 for x in pred(h)]
         gb = g * bigl
         for h in s1 + s2 + p1 + p2:
             cont.append(gb + h)
             cont.append(h * bigl + g)
         for b in [g] + s1 + p1:
-            lb = lanes[b]
-            if lb.left_neighbor is not None and lb.left_neighbor in m:
-                left.append(gb + m[lb.left_neighbor])
-            if lb.right_neighbor is not None and lb.right_neighbor in m:
-                right.append(gb + m[lb.right_neighbor])
+            lb, rb = sides(b)
+            if lb >= 0:
+                left.append(gb + lb)
+            if rb >= 0:
+                right.append(gb + rb)
     allk = np.concatenate([np.asarray(cont, np.int64), np.asarray(left, np.int64),
                            np.asarray(right, np.int64)])
     allb = np.concatenate([np.full(len(cont), 1, np.int8), np.full(len(left), 2, np.int8),
@@ -1148,7 +1174,7 @@ def _lane_relations(scenes, lanes, lane_scene, used: np.ndarray,
     keys, inv = np.unique(allk, return_inverse=True)
     bits = np.zeros(len(keys), np.int8)
     np.bitwise_or.at(bits, inv, allb)
-    return {"keys": keys, "bits": bits, "scene_has_links": links}
+    return {"keys": keys, "bits": bits}
 
 
 # ============================================================================ pairs
@@ -1188,38 +1214,55 @@ def _follow(ch: _Chunk, cfg: SyntheticConfig, pairs, heading: np.ndarray, lane):
     # (not side by side, as pedestrians walking together are)
     corridor = (np.abs(y) <= cfg.follow_lateral) & (x > 2 * np.abs(y)) & \
         (hdiff <= cfg.follow_max_heading_diff)
-    onpath = corridor
+    # where ``ahead`` is false nothing below matters (f = ahead & onpath), so the on-path
+    # tests are evaluated only at (pair, step)s that are ahead
+    onpath = corridor.copy()
     if lane is not None and lane.get("row") is not None:
         row = lane["row"]
         ri_, rj_ = row[i], row[j]
         both = (ri_ >= 0) & (rj_ >= 0)
         if both.any():
             ri_c, rj_c = np.maximum(ri_, 0), np.maximum(rj_, 0)
-            colg = lane["colg"][ri_c]  # [P, K] the target's lanes
-            last = lane["last_in"][ri_c]  # [P, K] last future step (0-based from t0) in set
-            gj = lane["near2"][rj_c][:, t0 - lane["lo"]:]  # [P, Tf, 2] the other's closest lanes
-            tt = np.arange(Tf)
-            eq = (gj[:, :, :, None] == colg[:, None, None, :]) & (gj[:, :, :, None] >= 0)
-            later = (eq & (last[:, None, None, :] >= tt[None, :, None, None])).any((2, 3))
-            sp = lane["succ_pad"][ri_c]  # [P, S] successors of the target's last lanes
-            succ = ((gj[:, :, :, None] == sp[:, None, None, :])
-                    & (gj[:, :, :, None] >= 0)).any((2, 3))
-            has_i = lane["near2"][ri_c][:, t0 - lane["lo"]:, 0] >= 0
-            mapped = both[:, None] & has_i & (gj[..., 0] >= 0)
-            onpath = np.where(mapped, later | succ, corridor)
+            f0 = t0 - lane["lo"]
+            near2 = lane["near2"]
+            mapped = ahead & both[:, None] & (near2[ri_c, f0:, 0] >= 0) \
+                & (near2[rj_c, f0:, 0] >= 0)
+            pp, ts = np.nonzero(mapped)
+            ra = ri_c[pp]
+            gj = near2[rj_c[pp], f0 + ts]  # [Q, 2] the other's closest lanes there
+            big_l = np.int64(lane["n_lanes"] + 1)
+            # the target's lanes (row, lane) -> last future step (0-based from t0) in its set
+            colg = lane["colg"]
+            cr, cc = np.nonzero(colg >= 0)
+            tkey = cr * big_l + colg[cr, cc]
+            order = np.argsort(tkey)
+            tkey, tlast = tkey[order], lane["last_in"][cr, cc][order]
+            # successors of the target's last lanes
+            sp = lane["succ_pad"]
+            sr, sc_ = np.nonzero(sp >= 0)
+            skey = np.unique(sr * big_l + sp[sr, sc_])
+            hit = np.zeros(len(pp), bool)
+            for c2 in (0, 1):
+                g = gj[:, c2]
+                q = ra * big_l + g
+                ok = g >= 0
+                if len(tkey):
+                    k = np.minimum(np.searchsorted(tkey, q), len(tkey) - 1)
+                    hit |= ok & (tkey[k] == q) & (tlast[k] >= ts)  # on its lane, now or later
+                if len(skey):
+                    k = np.minimum(np.searchsorted(skey, q), len(skey) - 1)
+                    hit |= ok & (skey[k] == q)  # on a successor of its last lane
+            onpath[pp, ts] = hit
     # the paper's path notion as well: the other agent is where the target's own trajectory
     # goes later (within follow_lateral of it), e.g. ahead inside a junction
-    cand = ahead & ~onpath
-    rows = np.nonzero(cand.any(1))[0]
-    if len(rows):
-        q = pi[rows]
-        segok = vi[rows, 1:] & vi[rows, :-1]
-        dmat, _ = _point_seg(pj[rows, :, None, 0], pj[rows, :, None, 1],
-                             q[:, None, :-1, 0], q[:, None, :-1, 1],
-                             q[:, None, 1:, 0], q[:, None, 1:, 1], False)
-        later_seg = np.arange(Tf - 1)[None, None, :] >= np.arange(Tf)[None, :, None]
-        dmat = np.where(segok[:, None, :] & later_seg, dmat, np.inf)
-        onpath[rows] |= dmat.min(2) <= cfg.follow_lateral
+    cp, ct = np.nonzero(ahead & ~onpath)
+    if len(cp):
+        q = pi[cp]  # [Q, Tf, 2] the target's path
+        segok = vi[cp, 1:] & vi[cp, :-1] & (np.arange(Tf - 1)[None, :] >= ct[:, None])
+        pt = pj[cp, ct]
+        dmat, _ = _point_seg(pt[:, None, 0], pt[:, None, 1], q[:, :-1, 0], q[:, :-1, 1],
+                             q[:, 1:, 0], q[:, 1:, 1], False)
+        onpath[cp, ct] |= np.where(segok, dmat, np.inf).min(1) <= cfg.follow_lateral
     f = ahead & onpath
     # only the nearest such agent is followed (the immediate leader)
     dm = np.where(f, dist, np.inf)
@@ -1289,37 +1332,64 @@ def _start_lanes(ch: _Chunk, cfg: SyntheticConfig, lane, agents: np.ndarray,
     return out
 
 
-def _chain_poly(gk: int, forward: bool, lane, scenes, offs) -> np.ndarray | None:
-    """The polyline of lane ``gk`` and the lanes that continue it (forward: successors,
-    else predecessors; depth 2, only a unique touching one), if that chain holds a junction
-    lane; else None."""
-    lanes, lane_scene, pts, off, is_int = (lane["lanes"], lane["lane_scene"], lane["pts"],
-                                           lane["pt_off"], lane["is_int"])
-    id_maps = lane["id_maps"]
-    si = int(lane_scene[gk])
-    m = id_maps.get(si)
-    if m is None:
-        m = {ln.id: offs[si] + q for q, ln in enumerate(scenes[si].lanes)}
-        id_maps[si] = m
-    chain = [gk]
-    for _ in range(2):
-        cur = chain[-1] if forward else chain[0]
-        ln = lanes[cur]
-        nxt = [m[x] for x in (ln.successors if forward else ln.predecessors) if x in m]
-        # the lane that continues this one (touching it); none or a fork: stop
-        end = pts[off[cur + 1] - 1] if forward else pts[off[cur]]
-        nxt = [h for h in nxt if float(np.abs(
-            (pts[off[h]] if forward else pts[off[h + 1] - 1]) - end).sum()) < 1.0]
-        if len(nxt) != 1:
+def _chain_polys(lane, starts: np.ndarray, forward: bool) -> tuple[np.ndarray, np.ndarray]:
+    """Per start lane: the polyline of the lane and the lanes that continue it (forward:
+    successors, else predecessors; depth 2, only a unique touching one), walked from the
+    start lane's side (backward: reversed), padded to one length by repeating its last point.
+    Only chains that hold a junction lane count. Returns (the rows of ``starts`` that have
+    such a chain, their polylines [m, L, 2] float64)."""
+    pts, off, is_int, graph = lane["pts"], lane["pt_off"], lane["is_int"], lane["graph"]
+    first_pt, last_pt = pts[off[:-1]], pts[off[1:] - 1]
+    uniq, inv = np.unique(starts, return_inverse=True)
+    nu = len(uniq)
+    chain = np.full((nu, 3), -1, np.int64)  # walk order from the start lane
+    chain[:, 0] = uniq
+    links = graph.succ if forward else graph.pred
+    active = np.arange(nu)
+    for level in (1, 2):
+        if not len(active):
             break
+        cur = chain[active, level - 1]
+        cand = [links(g) for g in cur.tolist()]
+        nc = np.fromiter(map(len, cand), np.int64, len(cand))
+        h = np.fromiter((x for c in cand for x in c), np.int64, int(nc.sum()))
+        owner = np.repeat(np.arange(len(cur)), nc)
+        # the lane that continues this one (touching it); none or a fork: the chain stops
         if forward:
-            chain.append(nxt[0])
+            touch = np.abs(first_pt[h] - last_pt[cur[owner]]).sum(-1) < 1.0
         else:
-            chain.insert(0, nxt[0])
-    # only where the extension runs through a junction
-    if not any(is_int[c] for c in chain):
-        return None
-    return np.concatenate([pts[off[c]: off[c + 1]] for c in chain]).astype(np.float64)
+            touch = np.abs(last_pt[h] - first_pt[cur[owner]]).sum(-1) < 1.0
+        nt = np.bincount(owner[touch], minlength=len(cur))
+        one = nt == 1
+        nxt = np.full(len(cur), -1, np.int64)
+        nxt[owner[touch][one[owner[touch]]]] = h[touch][one[owner[touch]]]
+        chain[active[one], level] = nxt[one]
+        active = active[one]
+    has_int = (np.where(chain >= 0, is_int[np.maximum(chain, 0)], False)).any(1)
+    rows = np.nonzero(has_int[inv])[0]
+    ch_r = chain[inv[rows]]  # [m, 3]
+    m = len(rows)
+    if m == 0:
+        return rows, np.zeros((0, 1, 2))
+    ln_ = np.maximum(ch_r, 0)
+    cnt = np.where(ch_r >= 0, off[ln_ + 1] - off[ln_], 0)  # points per chain lane
+    n_r = cnt.sum(1)
+    L = int(n_r.max())
+    # forward: each lane's points in order; backward: the chain was [n2, n1, start]
+    # concatenated and reversed, i.e. each lane's points reversed, start lane first
+    if forward:
+        st, step = off[ln_], 1
+    else:
+        st, step = off[ln_ + 1] - 1, -1
+    c = cnt.ravel()
+    flat = np.repeat(st.ravel(), c) + step * (np.arange(int(c.sum()))
+                                              - np.repeat(np.cumsum(c) - c, c))
+    row_of = np.repeat(np.arange(m), n_r)
+    col = np.arange(len(flat)) - np.repeat(np.cumsum(n_r) - n_r, n_r)
+    idx = np.empty((m, L), np.int64)
+    idx[:] = flat[np.cumsum(n_r) - 1][:, None]  # pad: the last point
+    idx[row_of, col] = flat
+    return rows, pts[idx].astype(np.float64)
 
 
 def _extensions(ch: _Chunk, cfg: SyntheticConfig, lane, agents: np.ndarray, forward: bool,
@@ -1343,26 +1413,13 @@ def _extensions(ch: _Chunk, cfg: SyntheticConfig, lane, agents: np.ndarray, forw
     step = np.where(anyv, (T - 1 - np.argmax(V[:, ::-1], 1)) if forward else np.argmax(V, 1), 0)
     g = _start_lanes(ch, cfg, lane, agents, step, heading)
     g[~anyv] = -1
-    scenes = ch.scenes
-    offs = np.concatenate([[0], np.cumsum([len(sc.lanes) for sc in scenes])]).tolist()
-    cache = lane.setdefault("chain_cache", {})  # (start lane, forward) -> polyline or None
-    polys, rows = [], []
-    for k in range(n):
-        gk = int(g[k])
-        if gk < 0:
-            continue
-        key = (gk, forward)
-        if key not in cache:
-            cache[key] = _chain_poly(gk, forward, lane, scenes, offs)
-        if cache[key] is not None:
-            polys.append(cache[key] if forward else cache[key][::-1])  # walk from the agent
-            rows.append(k)
-    if not rows:
+    cand = np.nonzero(g >= 0)[0]
+    sub, poly = _chain_polys(lane, g[cand], forward)
+    if not len(sub):
         return empty
-    rows_a = np.array(rows)
-    # all chains at once: [m, L, 2] padded by repeating the last point (zero-length segments)
-    L = max(len(x) for x in polys)
-    poly = np.stack([np.concatenate([x, np.repeat(x[-1:], L - len(x), 0)]) for x in polys])
+    rows_a = cand[sub]
+    rows = rows_a.tolist()
+    L = poly.shape[1]
     a = agents[rows_a]
     st = step[rows_a]
     p = ch.pos[a, st].astype(np.float64)
