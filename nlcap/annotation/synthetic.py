@@ -537,6 +537,39 @@ def _point_seg(px, py, ax, ay, bx, by, want_side=True):
     return d, side
 
 
+def _point_dist_rows(px: np.ndarray, py: np.ndarray, ax: np.ndarray, ay: np.ndarray,
+                     bx: np.ndarray, by: np.ndarray, rows: int = 2048) -> np.ndarray:
+    """:func:`_point_seg`'s distance (bit for bit: the same float32 operations in the same
+    order) of points ``px, py [P, T]`` to one segment per row (``ax ... by [P]``), in row
+    blocks with reused buffers."""
+    P, T = px.shape
+    out = np.empty((P, T), np.result_type(px, ax))
+    ex_all = bx - ax
+    ey_all = by - ay
+    den_all = ex_all * ex_all + ey_all * ey_all
+    den_all = np.where(den_all > 0, den_all, 1.0).astype(den_all.dtype)
+    for r0 in range(0, P, rows):
+        r1 = min(P, r0 + rows)
+        ex, ey = ex_all[r0:r1, None], ey_all[r0:r1, None]
+        qx = px[r0:r1] - ax[r0:r1, None]
+        qy = py[r0:r1] - ay[r0:r1, None]
+        u = qx * ex
+        t = qy * ey
+        u += t
+        u /= den_all[r0:r1, None]
+        np.clip(u, 0.0, 1.0, out=u)
+        np.multiply(u, ex, out=t)
+        np.subtract(qx, t, out=qx)  # dx
+        np.multiply(u, ey, out=t)
+        np.subtract(qy, t, out=qy)  # dy
+        np.multiply(qx, qx, out=qx)
+        np.multiply(qy, qy, out=qy)
+        o = out[r0:r1]
+        np.add(qx, qy, out=o)
+        np.sqrt(o, out=o)
+    return out
+
+
 # ============================================================================ chunk
 class _Chunk:
     """Flat per-agent arrays of a chunk of scenes with equal (T, n_past, dt)."""
@@ -793,6 +826,16 @@ def _segments_lists(ch: _Chunk, A, S, E, TK, R):
     return [per[off[i]: off[i + 1]] for i in range(len(ch.scenes))]
 
 
+def _seg_min(x: np.ndarray, start: np.ndarray, size: np.ndarray) -> np.ndarray:
+    """``np.minimum.reduceat(x, start, axis=0)`` for groups of ``size >= 1`` rows (faster
+    for many small groups: one pass per row rank within the groups)."""
+    out = x[start]
+    for k in range(1, int(size.max()) if len(size) else 1):
+        g = np.nonzero(size > k)[0]
+        out[g] = np.minimum(out[g], x[start[g] + k])
+    return out
+
+
 # ============================================================================ lanes
 def _lanes(ch: _Chunk, cfg: SyntheticConfig, elig: np.ndarray, heading: np.ndarray):
     """Lane labels ``[N, T - t0]`` (from t = 0), nearest lane ids and lane columns, or None."""
@@ -845,24 +888,34 @@ def _lanes(ch: _Chunk, cfg: SyntheticConfig, elig: np.ndarray, heading: np.ndarr
     if len(li) == 0:
         return {"label": np.zeros((len(ch.scene_of), T - t0), np.int8), "row": None}
     links = _scene_links(scenes)
-    need_side = bool((~links).any())
     Px = np.where(V, P[..., 0], 0)
     Py = np.where(V, P[..., 1], 0)
-    dd, side = _point_seg(Px[li], Py[li], sa[ri, 0][:, None], sa[ri, 1][:, None],
-                          sb[ri, 0][:, None], sb[ri, 1][:, None], need_side)
+    sar, sbr = sa[ri], sb[ri]
+    dd = _point_dist_rows(Px[li], Py[li], sar[:, 0], sar[:, 1], sbr[:, 0], sbr[:, 1])
     dd[~V[li]] = big
     # reduce over the segments of each (agent, lane); pairs are sorted by agent, then segment
     gl = seg_lane[ri]
     newg = np.concatenate([[True], (li[1:] != li[:-1]) | (gl[1:] != gl[:-1])])
     gstart = np.nonzero(newg)[0]
-    D = np.minimum.reduceat(dd, gstart, axis=0)
-    df, _ = _point_seg(pf[li, 0], pf[li, 1], sa[ri, 0], sa[ri, 1], sb[ri, 0], sb[ri, 1], False)
+    gsize = np.diff(np.append(gstart, len(dd)))
+    D = _seg_min(dd, gstart, gsize)
+    df, _ = _point_seg(pf[li, 0], pf[li, 1], sar[:, 0], sar[:, 1], sbr[:, 0], sbr[:, 1], False)
     Dfirst = np.minimum.reduceat(df, gstart)
-    if need_side:  # signed offset (left positive) at the nearest segment
-        ismin = dd <= np.repeat(D, np.diff(np.append(gstart, len(dd))), axis=0)
-        Sd = np.maximum.reduceat(np.where(ismin, np.sign(side) * dd, -big), gstart, axis=0)
-    else:
-        Sd = np.zeros_like(D)
+    # signed offset (left positive) at the nearest segment: only maps without neighbour
+    # links use it (a group's segments are of one lane, hence of one scene)
+    Sd = np.zeros_like(D)
+    gnol = np.nonzero(~links[seg_scene[ri[gstart]]])[0]
+    if len(gnol):
+        pr = np.concatenate([np.arange(gstart[g], gstart[g] + gsize[g]) for g in gnol.tolist()])
+        ex = sbr[pr, 0][:, None] - sar[pr, 0][:, None]
+        ey = sbr[pr, 1][:, None] - sar[pr, 1][:, None]
+        qx = Px[li[pr]] - sar[pr, 0][:, None]
+        qy = Py[li[pr]] - sar[pr, 1][:, None]
+        side = ex * qy - ey * qx
+        ddp = dd[pr]
+        ismin = ddp <= np.repeat(D[gnol], gsize[gnol], axis=0)
+        Sd[gnol] = np.maximum.reduceat(np.where(ismin, np.sign(side) * ddp, -big),
+                                       np.cumsum(gsize[gnol]) - gsize[gnol], axis=0)
     g_agent = li[gstart]
     g_lane = gl[gstart]
     # per agent-step nearest distance; keep only lanes that are ever in the closest set
@@ -875,8 +928,8 @@ def _lanes(ch: _Chunk, cfg: SyntheticConfig, elig: np.ndarray, heading: np.ndarr
     near_first = np.full(len(ch.scene_of), -1, np.int64)
     okf = fmin <= cfg.lane_max_dist
     near_first[ag[g_agent[astart][okf]]] = g_lane[fg[okf]]
-    dmin_g = np.minimum.reduceat(D, astart, axis=0)
-    dmin_g = np.repeat(dmin_g, np.diff(np.append(astart, len(D))), axis=0)
+    asize = np.diff(np.append(astart, len(D)))
+    dmin_g = np.repeat(_seg_min(D, astart, asize), asize, axis=0)
     ever = (((D < cfg.lane_tie) | (D <= dmin_g)) & (D < big)).any(1)
     if cfg.lane_change_end_offset > 0:  # neighbours at the last step (change under way)
         lvs = np.where(V.any(1), Tl - 1 - np.argmax(V[:, ::-1], 1), 0)
@@ -1480,6 +1533,102 @@ def _extensions(ch: _Chunk, cfg: SyntheticConfig, lane, agents: np.ndarray, forw
     return P, Tt, ok
 
 
+_BLOCK = 8  # segments per block in the culled path tests
+_CULL_MARGIN = 0.05  # m added to box tests (far above float32 rounding at these scales)
+
+
+def _seg_blocks(p: np.ndarray, v: np.ndarray, blk: int = _BLOCK):
+    """Segments of paths ``p [Q, n, 2]`` (valid where both ends are) padded to whole blocks,
+    with each block's bounding box. Returns (a [Q, nb*blk, 2], b, ok [Q, nb*blk],
+    box [Q, nb, 4] as x0, x1, y0, y1; +-inf for a block without a valid segment)."""
+    Q, n = p.shape[:2]
+    ns = max(n - 1, 0)
+    nb = max(1, -(-ns // blk))
+    pad = nb * blk - ns
+    a = np.concatenate([p[:, :-1], np.zeros((Q, pad, 2), p.dtype)], 1)
+    b = np.concatenate([p[:, 1:], np.zeros((Q, pad, 2), p.dtype)], 1)
+    ok = np.concatenate([v[:, 1:] & v[:, :-1], np.zeros((Q, pad), bool)], 1)
+    lo = np.where(ok[..., None], np.minimum(a, b), np.inf).reshape(Q, nb, blk, 2).min(2)
+    hi = np.where(ok[..., None], np.maximum(a, b), -np.inf).reshape(Q, nb, blk, 2).max(2)
+    box = np.stack([lo[..., 0], hi[..., 0], lo[..., 1], hi[..., 1]], -1)
+    return a, b, ok, box
+
+
+def _near_path(pa: np.ndarray, va: np.ndarray, pb: np.ndarray, vb: np.ndarray,
+               r: float) -> np.ndarray:
+    """``[Q, na]``: the valid point of path a lies within ``r`` (:func:`_point_seg`) of a
+    valid segment of path b. Distances are computed only for blocks of b's segments whose
+    box, grown by ``r``, holds the point (the test's outcome is the same as for all)."""
+    Q, na = pa.shape[:2]
+    out = np.zeros((Q, na), bool)
+    if Q == 0 or pb.shape[1] < 2:
+        return out
+    sa, sb, ok, box = _seg_blocks(pb, vb)
+    g = r + _CULL_MARGIN
+    x, y = pa[..., 0][..., None], pa[..., 1][..., None]
+    near = ((x >= box[:, None, :, 0] - g) & (x <= box[:, None, :, 1] + g)
+            & (y >= box[:, None, :, 2] - g) & (y <= box[:, None, :, 3] + g)
+            & va[..., None])
+    q, k, blk = np.nonzero(near)
+    if not len(q):
+        return out
+    cols = blk[:, None] * _BLOCK + np.arange(_BLOCK)[None, :]
+    A, B = sa[q[:, None], cols], sb[q[:, None], cols]
+    pt = pa[q, k]
+    d, _ = _point_seg(pt[:, None, 0], pt[:, None, 1], A[..., 0], A[..., 1], B[..., 0],
+                      B[..., 1], False)
+    hit = (np.where(ok[q[:, None], cols], d, np.inf) <= r).any(1)
+    out[q[hit], k[hit]] = True
+    return out
+
+
+def _crossings(pa: np.ndarray, va: np.ndarray, pb: np.ndarray, vb: np.ndarray):
+    """Proper crossings of the valid segments of paths a and b (strict orientation test):
+    per segment of a ``[Q, na-1]`` and of b ``[Q, nb-1]``, whether it crosses one of the
+    other's. Only pairs of segment blocks whose boxes overlap are tested."""
+    Q = len(pa)
+    ca = np.zeros((Q, max(pa.shape[1] - 1, 0)), bool)
+    cb = np.zeros((Q, max(pb.shape[1] - 1, 0)), bool)
+    if Q == 0 or pa.shape[1] < 2 or pb.shape[1] < 2:
+        return ca, cb
+    a0, a1, oka, boxa = _seg_blocks(pa, va)
+    c0, c1, okb, boxb = _seg_blocks(pb, vb)
+    g = _CULL_MARGIN
+    over = ((boxa[:, :, None, 0] <= boxb[:, None, :, 1] + g)
+            & (boxb[:, None, :, 0] <= boxa[:, :, None, 1] + g)
+            & (boxa[:, :, None, 2] <= boxb[:, None, :, 3] + g)
+            & (boxb[:, None, :, 2] <= boxa[:, :, None, 3] + g))
+    q, ba, bb = np.nonzero(over)
+    if not len(q):
+        return ca, cb
+    ar = np.arange(_BLOCK)
+    ia = ba[:, None] * _BLOCK + ar[None, :]  # [M, blk]
+    ib = bb[:, None] * _BLOCK + ar[None, :]
+    A0, A1 = a0[q[:, None], ia][:, :, None, :], a1[q[:, None], ia][:, :, None, :]
+    C0, C1 = c0[q[:, None], ib][:, None, :, :], c1[q[:, None], ib][:, None, :, :]
+
+    def orient(ax, ay, bx, by, cx, cy):
+        return (bx - ax) * (cy - ay) - (by - ay) * (cx - ax)
+
+    o1 = orient(A0[..., 0], A0[..., 1], A1[..., 0], A1[..., 1], C0[..., 0], C0[..., 1])
+    o2 = orient(A0[..., 0], A0[..., 1], A1[..., 0], A1[..., 1], C1[..., 0], C1[..., 1])
+    o3 = orient(C0[..., 0], C0[..., 1], C1[..., 0], C1[..., 1], A0[..., 0], A0[..., 1])
+    o4 = orient(C0[..., 0], C0[..., 1], C1[..., 0], C1[..., 1], A1[..., 0], A1[..., 1])
+    cross = ((o1 * o2 < 0) & (o3 * o4 < 0) & oka[q[:, None], ia][:, :, None]
+             & okb[q[:, None], ib][:, None, :])
+    xa, xb = cross.any(2), cross.any(1)  # [M, blk]
+    na_, nb_ = ca.shape[1], cb.shape[1]
+    qa, ka = np.nonzero(xa)
+    sa_ = ia[qa, ka]
+    m = sa_ < na_
+    ca[q[qa][m], sa_[m]] = True
+    qb, kb = np.nonzero(xb)
+    sb_ = ib[qb, kb]
+    m = sb_ < nb_
+    cb[q[qb][m], sb_[m]] = True
+    return ca, cb
+
+
 def _yield(ch: _Chunk, cfg: SyntheticConfig, pairs, speed: np.ndarray, lane=None,
            debug: dict | None = None, heading: np.ndarray | None = None):
     """Yield segments: the target reaches the area where its path meets the other's more
@@ -1535,33 +1684,13 @@ def _yield(ch: _Chunk, cfg: SyntheticConfig, pairs, speed: np.ndarray, lane=None
         return empty
     i, j, pi, vi, ti, pj, vj, tj = (x[ok] for x in (i, j, pi, vi, ti, pj, vj, tj))
 
-    def seg_dist(pa, va, pb, vb):
-        """[Q, na, nb-1] distances of a's points to b's segments (big where invalid)."""
-        segok = vb[:, 1:] & vb[:, :-1]
-        dmat, _ = _point_seg(pa[:, :, None, 0], pa[:, :, None, 1],
-                             pb[:, None, :-1, 0], pb[:, None, :-1, 1],
-                             pb[:, None, 1:, 0], pb[:, None, 1:, 1], False)
-        return np.where(segok[:, None, :] & va[:, :, None], dmat, big)
-
-    dij = seg_dist(pi, vi, pj, vj)  # i's points to j's segments
-    dji = seg_dist(pj, vj, pi, vi)  # j's points to i's segments
-
-    def orient(ax, ay, bx, by, cx, cy):
-        return (bx - ax) * (cy - ay) - (by - ay) * (cx - ax)
-
-    a0, a1 = pi[:, :-1, None, :], pi[:, 1:, None, :]
-    c0, c1 = pj[:, None, :-1, :], pj[:, None, 1:, :]
-    o1 = orient(a0[..., 0], a0[..., 1], a1[..., 0], a1[..., 1], c0[..., 0], c0[..., 1])
-    o2 = orient(a0[..., 0], a0[..., 1], a1[..., 0], a1[..., 1], c1[..., 0], c1[..., 1])
-    o3 = orient(c0[..., 0], c0[..., 1], c1[..., 0], c1[..., 1], a0[..., 0], a0[..., 1])
-    o4 = orient(c0[..., 0], c0[..., 1], c1[..., 0], c1[..., 1], a1[..., 0], a1[..., 1])
-    segi = vi[:, 1:] & vi[:, :-1]
-    segj = vj[:, 1:] & vj[:, :-1]
-    cross = (o1 * o2 < 0) & (o3 * o4 < 0) & segi[:, :, None] & segj[:, None, :]
-    in_i = dij.min(2) <= b
-    in_i[:, 1:] |= cross.any(2)
-    in_j = dji.min(2) <= b
-    in_j[:, 1:] |= cross.any(1)
+    # which points lie in the shared area: within the buffer of the other's path, or where
+    # a segment crosses it (exact tests, only on blocks of segments whose boxes are near)
+    ci, cj = _crossings(pi, vi, pj, vj)
+    in_i = _near_path(pi, vi, pj, vj, b)
+    in_i[:, 1:] |= ci
+    in_j = _near_path(pj, vj, pi, vi, b)
+    in_j[:, 1:] |= cj
     has_i, has_j = in_i.any(1), in_j.any(1)
     ei = np.argmax(in_i, 1)  # first point in the shared area
     ej = np.argmax(in_j, 1)
@@ -1580,7 +1709,10 @@ def _yield(ch: _Chunk, cfg: SyntheticConfig, pairs, speed: np.ndarray, lane=None
     pre_ok = (arclen(pi, vi, ei) > cfg.yield_prefix) & (arclen(pj, vj, ej) > cfg.yield_prefix)
     # the other's first point is far from the target's approach (segments before ei)
     fj = np.argmax(vj, 1)
-    dstart = dji[ar, fj]
+    pf = pj[ar, fj]
+    dstart, _ = _point_seg(pf[:, None, 0], pf[:, None, 1], pi[:, :-1, 0], pi[:, :-1, 1],
+                           pi[:, 1:, 0], pi[:, 1:, 1], False)
+    dstart = np.where(vi[:, 1:] & vi[:, :-1] & vj[ar, fj][:, None], dstart, big)
     before_e = np.arange(pi.shape[1] - 1)[None, :] < ei[:, None]
     dstart = np.where(before_e, dstart, big).min(1)
     init_ok = dstart > cfg.yield_initial_distance
