@@ -887,6 +887,9 @@ def _lanes(ch: _Chunk, cfg: SyntheticConfig, elig: np.ndarray, heading: np.ndarr
     li, ri = li[ok], ri[ok]
     if len(li) == 0:
         return {"label": np.zeros((len(ch.scene_of), T - t0), np.int8), "row": None}
+    # each agent's candidate segments (sorted by agent, then segment): _start_lanes' searches
+    # near one of the agent's points are a subset of these
+    pair_off = np.concatenate([[0], np.cumsum(np.bincount(li, minlength=len(ag)))])
     links = _scene_links(scenes)
     Px = np.where(V, P[..., 0], 0)
     Py = np.where(V, P[..., 1], 0)
@@ -993,7 +996,8 @@ def _lanes(ch: _Chunk, cfg: SyntheticConfig, elig: np.ndarray, heading: np.ndarr
             "near2": g2, "succ_pad": succ_pad, "n_lanes": len(lanes), "lanes": lanes,
             "lane_scene": lane_scene, "pts": pts, "pt_off": np.concatenate([[0], np.cumsum(npts)]),
             "is_int": is_int, "graph": graph, "lo": lo, "near_first": near_first,
-            "seg_a": sa, "seg_b": sb, "seg_lane": seg_lane, "seg_scene": seg_scene}
+            "seg_a": sa, "seg_b": sb, "seg_lane": seg_lane, "seg_scene": seg_scene,
+            "pair_off": pair_off, "pair_seg": ri}
 
 
 def _lane_block(ch, cfg, D3, S3, colg, is_int, V, has_links, graph: _LaneGraph, w: int,
@@ -1308,14 +1312,11 @@ def _follow(ch: _Chunk, cfg: SyntheticConfig, pairs, heading: np.ndarray, lane):
             onpath[pp, ts] = hit
     # the paper's path notion as well: the other agent is where the target's own trajectory
     # goes later (within follow_lateral of it), e.g. ahead inside a junction
-    cp, ct = np.nonzero(ahead & ~onpath)
-    if len(cp):
-        q = pi[cp]  # [Q, Tf, 2] the target's path
-        segok = vi[cp, 1:] & vi[cp, :-1] & (np.arange(Tf - 1)[None, :] >= ct[:, None])
-        pt = pj[cp, ct]
-        dmat, _ = _point_seg(pt[:, None, 0], pt[:, None, 1], q[:, :-1, 0], q[:, :-1, 1],
-                             q[:, 1:, 0], q[:, 1:, 1], False)
-        onpath[cp, ct] |= np.where(segok, dmat, np.inf).min(1) <= cfg.follow_lateral
+    cand = ahead & ~onpath
+    rows = np.nonzero(cand.any(1))[0]
+    if len(rows):
+        onpath[rows] |= _near_path(pj[rows], cand[rows], _seg_blocks(pi[rows], vi[rows]),
+                                   cfg.follow_lateral, later=True)
     f = ahead & onpath
     # only the nearest such agent is followed (the immediate leader)
     dm = np.where(f, dist, np.inf)
@@ -1358,7 +1359,17 @@ def _start_lanes(ch: _Chunk, cfg: SyntheticConfig, lane, agents: np.ndarray,
     if len(agents) == 0 or len(sa) == 0:
         return out
     p = ch.pos[agents, steps].astype(np.float64)
-    li, ri = _cross_groups(ch.scene_of[agents], seg_scene, len(ch.scenes))
+    r = lane["row"][agents] if lane.get("row") is not None else None
+    if r is not None and "pair_seg" in lane and (r >= 0).all():
+        # the agents' candidates from _lanes (boxes of all their points grown by more than
+        # lane_max_dist): the same pairs, in the same order, survive the test below
+        off = lane["pair_off"]
+        cnt = off[r + 1] - off[r]
+        li = np.repeat(np.arange(len(agents)), cnt)
+        ri = lane["pair_seg"][np.repeat(off[r], cnt) + np.arange(int(cnt.sum()))
+                              - np.repeat(np.cumsum(cnt) - cnt, cnt)]
+    else:
+        li, ri = _cross_groups(ch.scene_of[agents], seg_scene, len(ch.scenes))
     m = cfg.lane_max_dist
     ok = ((np.minimum(sa[ri, 0], sb[ri, 0]) <= p[li, 0] + m)
           & (np.maximum(sa[ri, 0], sb[ri, 0]) >= p[li, 0] - m)
@@ -1554,21 +1565,26 @@ def _seg_blocks(p: np.ndarray, v: np.ndarray, blk: int = _BLOCK):
     return a, b, ok, box
 
 
-def _near_path(pa: np.ndarray, va: np.ndarray, pb: np.ndarray, vb: np.ndarray,
-               r: float) -> np.ndarray:
+def _near_path(pa: np.ndarray, va: np.ndarray, blocks_b, r: float,
+               later: bool = False) -> np.ndarray:
     """``[Q, na]``: the valid point of path a lies within ``r`` (:func:`_point_seg`) of a
-    valid segment of path b. Distances are computed only for blocks of b's segments whose
-    box, grown by ``r``, holds the point (the test's outcome is the same as for all)."""
+    valid segment of path b (``later``: of one whose index is at least the point's;
+    ``blocks_b``: :func:`_seg_blocks` of path b).
+    Distances are computed only for blocks of b's segments whose box, grown by ``r``, holds
+    the point (the test's outcome is the same as for all)."""
     Q, na = pa.shape[:2]
     out = np.zeros((Q, na), bool)
-    if Q == 0 or pb.shape[1] < 2:
+    sa, sb, ok, box = blocks_b
+    if Q == 0 or sa.shape[1] == 0:
         return out
-    sa, sb, ok, box = _seg_blocks(pb, vb)
     g = r + _CULL_MARGIN
     x, y = pa[..., 0][..., None], pa[..., 1][..., None]
     near = ((x >= box[:, None, :, 0] - g) & (x <= box[:, None, :, 1] + g)
             & (y >= box[:, None, :, 2] - g) & (y <= box[:, None, :, 3] + g)
             & va[..., None])
+    if later:
+        near &= (np.arange(near.shape[2]) * _BLOCK + _BLOCK - 1)[None, None, :] \
+            >= np.arange(na)[None, :, None]
     q, k, blk = np.nonzero(near)
     if not len(q):
         return out
@@ -1577,22 +1593,26 @@ def _near_path(pa: np.ndarray, va: np.ndarray, pb: np.ndarray, vb: np.ndarray,
     pt = pa[q, k]
     d, _ = _point_seg(pt[:, None, 0], pt[:, None, 1], A[..., 0], A[..., 1], B[..., 0],
                       B[..., 1], False)
-    hit = (np.where(ok[q[:, None], cols], d, np.inf) <= r).any(1)
+    use = ok[q[:, None], cols]
+    if later:
+        use &= cols >= k[:, None]
+    hit = (np.where(use, d, np.inf) <= r).any(1)
     out[q[hit], k[hit]] = True
     return out
 
 
-def _crossings(pa: np.ndarray, va: np.ndarray, pb: np.ndarray, vb: np.ndarray):
+def _crossings(blocks_a, blocks_b, na: int, nb: int):
     """Proper crossings of the valid segments of paths a and b (strict orientation test):
     per segment of a ``[Q, na-1]`` and of b ``[Q, nb-1]``, whether it crosses one of the
-    other's. Only pairs of segment blocks whose boxes overlap are tested."""
-    Q = len(pa)
-    ca = np.zeros((Q, max(pa.shape[1] - 1, 0)), bool)
-    cb = np.zeros((Q, max(pb.shape[1] - 1, 0)), bool)
-    if Q == 0 or pa.shape[1] < 2 or pb.shape[1] < 2:
+    other's (``na, nb``: points per path; blocks from :func:`_seg_blocks`). Only pairs of
+    segment blocks whose boxes overlap are tested."""
+    a0, a1, oka, boxa = blocks_a
+    c0, c1, okb, boxb = blocks_b
+    Q = len(a0)
+    ca = np.zeros((Q, max(na - 1, 0)), bool)
+    cb = np.zeros((Q, max(nb - 1, 0)), bool)
+    if Q == 0 or na < 2 or nb < 2:
         return ca, cb
-    a0, a1, oka, boxa = _seg_blocks(pa, va)
-    c0, c1, okb, boxb = _seg_blocks(pb, vb)
     g = _CULL_MARGIN
     over = ((boxa[:, :, None, 0] <= boxb[:, None, :, 1] + g)
             & (boxb[:, None, :, 0] <= boxa[:, :, None, 1] + g)
@@ -1686,10 +1706,11 @@ def _yield(ch: _Chunk, cfg: SyntheticConfig, pairs, speed: np.ndarray, lane=None
 
     # which points lie in the shared area: within the buffer of the other's path, or where
     # a segment crosses it (exact tests, only on blocks of segments whose boxes are near)
-    ci, cj = _crossings(pi, vi, pj, vj)
-    in_i = _near_path(pi, vi, pj, vj, b)
+    bi, bj = _seg_blocks(pi, vi), _seg_blocks(pj, vj)
+    ci, cj = _crossings(bi, bj, pi.shape[1], pj.shape[1])
+    in_i = _near_path(pi, vi, bj, b)
     in_i[:, 1:] |= ci
-    in_j = _near_path(pj, vj, pi, vi, b)
+    in_j = _near_path(pj, vj, bi, b)
     in_j[:, 1:] |= cj
     has_i, has_j = in_i.any(1), in_j.any(1)
     ei = np.argmax(in_i, 1)  # first point in the shared area
