@@ -952,8 +952,10 @@ def _lanes(ch: _Chunk, cfg: SyntheticConfig, elig: np.ndarray, heading: np.ndarr
     final = np.zeros((na, K), bool)
     g2 = np.full((na, Tl, 2), -1, np.int64)
     # agents in buckets of similar lane counts: the [agents, steps, lanes] arrays stay small
+    # (a column an agent does not have is never in its closest set: the labels do not
+    # depend on the buckets)
     lo_k = 1
-    for hi_k in (2, 4, 8, K):
+    for hi_k in (2, 4, 8, 16, K):
         if hi_k < lo_k:
             continue
         sub = np.nonzero((cnt >= lo_k) & (cnt <= hi_k))[0]
@@ -963,12 +965,12 @@ def _lanes(ch: _Chunk, cfg: SyntheticConfig, elig: np.ndarray, heading: np.ndarr
         pick = np.isin(g_agent, sub)
         pos_in = np.searchsorted(sub, g_agent[pick])
         kk = min(hi_k, K)
-        D3 = np.full((len(sub), Tl, kk), big, np.float32)
-        D3[pos_in, :, col[pick]] = D[pick]
+        D3 = np.full((len(sub), kk, Tl), big, np.float32)
+        D3[pos_in, col[pick]] = D[pick]
         S3 = None
         if not links.all():
-            S3 = np.zeros((len(sub), Tl, kk), np.float32)
-            S3[pos_in, :, col[pick]] = Sd[pick]
+            S3 = np.zeros((len(sub), kk, Tl), np.float32)
+            S3[pos_in, col[pick]] = Sd[pick]
         r = _lane_block(ch, cfg, D3, S3, colg[sub, :kk], is_int, V[sub],
                         links[ch.scene_of[ag[sub]]], graph, w, t0 - lo)
         lab[sub], last_in[sub, :kk], final[sub, :kk], g2[sub] = r
@@ -1002,34 +1004,36 @@ def _lanes(ch: _Chunk, cfg: SyntheticConfig, elig: np.ndarray, heading: np.ndarr
 
 def _lane_block(ch, cfg, D3, S3, colg, is_int, V, has_links, graph: _LaneGraph, w: int,
                 f0: int):
-    """Lane labels of a block of agents. ``D3 [n, Tl, K]`` distances to the agents' lane
-    columns ``colg [n, K]``; ``f0``: index of t = 0 in the steps. Returns (labels [n, Tl] before
-    the skip fill-in is applied to, last_in [n, K], final [n, K], two nearest lanes [n, Tl, 2])."""
+    """Lane labels of a block of agents. ``D3 [n, K, Tl]`` distances to the agents' lane
+    columns ``colg [n, K]`` (lanes before steps: reductions over the few lanes then run
+    along the contiguous steps); ``f0``: index of t = 0 in the steps. Returns (labels [n, Tl]
+    before the skip fill-in is applied to, last_in [n, K], final [n, K], two nearest lanes
+    [n, Tl, 2])."""
     big = np.float32(1e9)
-    n, Tl, K = D3.shape
+    n, K, Tl = D3.shape
     colint = np.where(colg >= 0, is_int[np.maximum(colg, 0)], False)
-    dmin = D3.min(2)
-    in_set = ((D3 < cfg.lane_tie) | (D3 <= dmin[..., None])) & V[..., None]
-    skip_int = (in_set & colint[:, None, :]).any(2)
-    cs = np.zeros((n, Tl + 1, K), np.int16)
-    np.cumsum(in_set, axis=1, out=cs[:, 1:])
+    dmin = D3.min(1)
+    in_set = ((D3 < cfg.lane_tie) | (D3 <= dmin[:, None, :])) & V[:, None, :]
+    skip_int = (in_set & colint[:, :, None]).any(1)
+    cs = np.zeros((n, K, Tl + 1), np.int16)
+    np.cumsum(in_set, axis=2, out=cs[:, :, 1:])
     tt = np.arange(Tl)
-    before = (cs[:, tt] - cs[:, np.maximum(tt - w, 0)]) > 0
-    after = (cs[:, np.minimum(tt + w, Tl)] - cs[:, tt]) > 0
-    nb = before.sum(2)
-    n_after = after.sum(2)
+    before = (cs[:, :, :Tl] - cs[:, :, np.maximum(tt - w, 0)]) > 0
+    after = (cs[:, :, np.minimum(tt + w, Tl)] - cs[:, :, :Tl]) > 0
+    nb = before.sum(1)
+    n_after = after.sum(1)
     skip = skip_int | (nb > cfg.lane_window_max_lanes) | (n_after > cfg.lane_window_max_lanes) \
         | (nb == 0) | (n_after == 0)
     # lane relations between the columns of each agent, looked up only where the before /
     # after sets share no lane (elsewhere the step is LaneKeep whatever the graph says)
     far = dmin > cfg.lane_max_dist
-    shared = (before & after).any(2)
+    shared = (before & after).any(1)
     need = ~shared & ~skip & ~far & V
     keep = shared.copy()
     chl = np.zeros((n, Tl), bool)
     chr_ = np.zeros((n, Tl), bool)
     if need.any():
-        involved = ((before | after) & need[..., None]).any(1)  # [n, K]
+        involved = ((before | after) & need[:, None, :]).any(2)  # [n, K]
         rel = _lane_relations(graph, np.unique(colg[involved & (colg >= 0)]))
         big_l = np.int64(len(graph.lanes) + 1)
         valid_q = involved[:, :, None] & involved[:, None, :] & ~np.eye(K, dtype=bool)[None]
@@ -1043,30 +1047,31 @@ def _lane_block(ch, cfg, D3, S3, colg, is_int, V, has_links, graph: _LaneGraph, 
         sel = np.isin(qa, rows)
         qa, qk, qk2, bits = qa[sel], qk[sel], qk2[sel], bits[sel]
         ra = np.searchsorted(rows, qa)
+        # relation matrices transposed ([row, to, from]) so that rel @ before is [row, to, t]
         cont = np.zeros((len(rows), K, K), np.float32)
         left = np.zeros((len(rows), K, K), np.float32)
         right = np.zeros((len(rows), K, K), np.float32)
-        cont[ra, qk, qk2] = (bits & 1) > 0
-        left[ra, qk, qk2] = (bits & 2) > 0
-        right[ra, qk, qk2] = (bits & 4) > 0
+        cont[ra, qk2, qk] = (bits & 1) > 0
+        left[ra, qk2, qk] = (bits & 2) > 0
+        right[ra, qk2, qk] = (bits & 4) > 0
         bf = before[rows].astype(np.float32)
         af = after[rows]
         nr = need[rows]
-        keep[rows] |= (((bf @ cont) > 0) & af).any(2) & nr
-        chl[rows] = (((bf @ left) > 0) & af).any(2) & nr
-        chr_[rows] = (((bf @ right) > 0) & af).any(2) & nr
+        keep[rows] |= (((cont @ bf) > 0) & af).any(1) & nr
+        chl[rows] = (((left @ bf) > 0) & af).any(1) & nr
+        chr_[rows] = (((right @ bf) > 0) & af).any(1) & nr
         # maps without neighbour links: the signed offsets decide (left positive)
         geo = ~has_links[rows]
         if geo.any() and S3 is not None:
             g_ = rows[geo]
             bo = before[g_] & ~after[g_]
             ao = after[g_] & ~before[g_]
-            kb = np.where(bo, D3[g_], big).argmin(2)
-            ka = np.where(ao, D3[g_], big).argmin(2)
-            sb_ = np.take_along_axis(S3[g_], kb[..., None], 2)[..., 0]
-            sa_ = np.take_along_axis(S3[g_], ka[..., None], 2)[..., 0]
+            kb = np.where(bo, D3[g_], big).argmin(1)
+            ka = np.where(ao, D3[g_], big).argmin(1)
+            sb_ = np.take_along_axis(S3[g_], kb[:, None, :], 1)[:, 0]
+            sa_ = np.take_along_axis(S3[g_], ka[:, None, :], 1)[:, 0]
             sep = np.abs(sb_ - sa_)
-            possible = bo.any(2) & ao.any(2) & (sep >= 1.5) & (sep <= 6.0) & ~keep[g_] & need[g_]
+            possible = bo.any(1) & ao.any(1) & (sep >= 1.5) & (sep <= 6.0) & ~keep[g_] & need[g_]
             chl[g_] = possible & (sb_ > sa_)
             chr_[g_] = possible & (sb_ < sa_)
     lab = np.zeros((n, Tl), np.int8)
@@ -1081,22 +1086,23 @@ def _lane_block(ch, cfg, D3, S3, colg, is_int, V, has_links, graph: _LaneGraph, 
         _lane_change_at_end(cfg, lab, D3, colg, V, w, graph)
     # for Follow: the last future step each column is in the closest set, the lanes of the
     # agent's last valid step, and per step its two closest lanes
-    fut = in_set[:, f0:] & ~far[:, f0:, None]
-    tf = np.arange(Tl - f0)[None, :, None]
-    last_in = np.where(fut, tf, -1).max(1)
+    fut = in_set[:, :, f0:] & ~far[:, None, f0:]
+    tf = np.arange(Tl - f0)[None, None, :]
+    last_in = np.where(fut, tf, -1).max(2)
     Vf = V[:, f0:]
     lastv = np.where(Vf.any(1), (Tl - f0 - 1) - np.argmax(Vf[:, ::-1], 1), 0)
-    final = fut[np.arange(n), lastv]
-    d2 = np.where(in_set & ~far[..., None], D3, big)
-    o1 = d2.argmin(2)[..., None]
+    ar = np.arange(n)
+    final = fut[ar, :, lastv]
+    d2 = np.where(in_set & ~far[:, None, :], D3, big)
+    o1 = d2.argmin(1)  # [n, Tl]
     if K >= 2:
         d2b = d2.copy()
-        np.put_along_axis(d2b, o1, big, 2)
-        o2 = np.concatenate([o1, d2b.argmin(2)[..., None]], 2)
+        d2b[ar[:, None], o1, tt[None, :]] = big
+        o2 = np.stack([o1, d2b.argmin(1)], -1)
     else:
-        o2 = np.concatenate([o1, o1], 2)
-    g2 = np.take_along_axis(np.broadcast_to(colg[:, None, :], d2.shape), o2, 2)
-    ok2 = np.take_along_axis(d2, o2, 2) < big
+        o2 = np.stack([o1, o1], -1)
+    g2 = colg[ar[:, None, None], o2]
+    ok2 = d2[ar[:, None, None], o2, tt[None, :, None]] < big
     if K < 2:
         ok2[..., 1] = False
     g2 = np.where(ok2, g2, -1)
@@ -1107,19 +1113,19 @@ def _lane_change_at_end(cfg, lab, D3, colg, V, w, graph: _LaneGraph):
     """A lane change under way where the trajectory ends: at the last valid step the agent is
     ``lane_change_end_offset`` or more off its nearest lane's centreline, has moved away from
     it and toward the second nearest over the last window, and that lane is the nearest's
-    left / right neighbour (lane graph). Labels that last step (in place)."""
+    left / right neighbour (lane graph). Labels that last step (in place). ``D3 [n, K, Tl]``."""
     big = np.float32(1e9)
-    n, Tl, K = D3.shape
+    n, K, Tl = D3.shape
     ar = np.arange(n)
     lv = np.where(V.any(1), Tl - 1 - np.argmax(V[:, ::-1], 1), 0)
     wv = np.maximum(lv - w, 0)
-    dl = D3[ar, lv].copy()
+    dl = D3[ar, :, lv].copy()
     k1 = dl.argmin(1)
     d1 = dl[ar, k1]
     dl[ar, k1] = big
     k2 = dl.argmin(1)
     d2 = dl[ar, k2]
-    moving = (D3[ar, wv, k1] < d1 - 0.05) & (D3[ar, wv, k2] > d2 + 0.05) & V[ar, wv]
+    moving = (D3[ar, k1, wv] < d1 - 0.05) & (D3[ar, k2, wv] > d2 + 0.05) & V[ar, wv]
     cand = (d1 >= cfg.lane_change_end_offset) & (d2 <= cfg.lane_max_dist) & moving \
         & (lab[ar, lv] == TOK["LaneKeep"]) & V[ar, lv]
     if not cand.any():
