@@ -186,7 +186,8 @@ class SyntheticConfig:
     #   (ties: that family order), so concurrent words are all kept (see FAMILIES)
     max_tokens: int = 8  # content tokens (M = max_tokens + 2 slots with <bos>, <eos>)
     max_agents: int = 4  # agents a description can refer to (select_agents)
-    chunk_scenes: int = 2048  # scenes per vectorised chunk (bounds memory)
+    chunk_scenes: int = 512  # scenes per vectorised chunk (bounds memory; larger is not
+    #   faster: temporaries stay in cache and forked workers reuse their pages)
 
     def __post_init__(self) -> None:
         for f in dataclasses.fields(self):
@@ -337,10 +338,19 @@ def annotate(scenes: Sequence[Scene] | Iterable[Scene], config: SyntheticConfig 
     import multiprocessing as mp
 
     if workers > 1 and len(parts) > 1 and "fork" in mp.get_all_start_methods():
+        # this process labels every w-th part itself while w - 1 forked ones do the rest
+        w = min(workers, len(parts))
+        mine = list(range(0, len(parts), w))
+        theirs = [k for k in range(len(parts)) if k % w]
         _FORK_STATE = (scenes, cfg, seed, return_segments)
+        results = [None] * len(parts)
         try:
-            with mp.get_context("fork").Pool(min(workers, len(parts))) as pool:
-                results = pool.map(_fork_job, parts, chunksize=1)
+            with mp.get_context("fork").Pool(w - 1) as pool:
+                pending = pool.map_async(_fork_job, [parts[k] for k in theirs], chunksize=1)
+                for k in mine:
+                    results[k] = _fork_job(parts[k])
+                for k, r in zip(theirs, pending.get()):
+                    results[k] = r
         finally:
             _FORK_STATE = None
     else:
@@ -631,7 +641,8 @@ def _annotate_chunk(scenes: list[Scene], cfg: SyntheticConfig, seed: int, want_s
     # ---------------------------------------------------------------- kinematics
     d = pos[:, 1:] - pos[:, :-1]
     dok = valid[:, 1:] & valid[:, :-1]
-    step = np.sqrt((d * d).sum(-1))
+    dsq = d * d
+    step = np.sqrt(dsq[..., 0] + dsq[..., 1])  # = (d * d).sum(-1), without a slow axis
     speed = np.empty((N, T), np.float32)
     speed[:, 1:] = step / dt
     speed[:, 0] = speed[:, 1]
@@ -691,8 +702,9 @@ def _annotate_chunk(scenes: list[Scene], cfg: SyntheticConfig, seed: int, want_s
     if cfg.turn_min_angle > 0:  # a turn must change the heading by turn_min_angle overall
         r, st, en, tk = _runs(lab_turn)
         wt = window_steps(cfg.turn_window, dt)
-        hu = np.degrees(np.unwrap(np.radians(heading.astype(np.float64)), axis=1))
-        dh = hu[r, np.minimum(en + wt, T - 1)] - hu[r, np.maximum(st - wt, 0)]
+        ur, rr = np.unique(r, return_inverse=True)  # rows unwrap independently
+        hu = np.degrees(np.unwrap(np.radians(heading[ur].astype(np.float64)), axis=1))
+        dh = hu[rr, np.minimum(en + wt, T - 1)] - hu[rr, np.maximum(st - wt, 0)]
         small = np.where(tk == TOK["TurnLeft"], dh < cfg.turn_min_angle, dh > -cfg.turn_min_angle)
         for a_, s_, e_ in zip(r[small], st[small], en[small]):
             lab_turn[a_, s_: e_ + 1] = 0
@@ -909,7 +921,8 @@ def _lanes(ch: _Chunk, cfg: SyntheticConfig, elig: np.ndarray, heading: np.ndarr
     Sd = np.zeros_like(D)
     gnol = np.nonzero(~links[seg_scene[ri[gstart]]])[0]
     if len(gnol):
-        pr = np.concatenate([np.arange(gstart[g], gstart[g] + gsize[g]) for g in gnol.tolist()])
+        gs = gsize[gnol]
+        pr = np.repeat(gstart[gnol], gs) + np.arange(int(gs.sum())) - np.repeat(np.cumsum(gs) - gs, gs)
         ex = sbr[pr, 0][:, None] - sar[pr, 0][:, None]
         ey = sbr[pr, 1][:, None] - sar[pr, 1][:, None]
         qx = Px[li[pr]] - sar[pr, 0][:, None]
@@ -1565,9 +1578,15 @@ def _seg_blocks(p: np.ndarray, v: np.ndarray, blk: int = _BLOCK):
     a = np.concatenate([p[:, :-1], np.zeros((Q, pad, 2), p.dtype)], 1)
     b = np.concatenate([p[:, 1:], np.zeros((Q, pad, 2), p.dtype)], 1)
     ok = np.concatenate([v[:, 1:] & v[:, :-1], np.zeros((Q, pad), bool)], 1)
-    lo = np.where(ok[..., None], np.minimum(a, b), np.inf).reshape(Q, nb, blk, 2).min(2)
-    hi = np.where(ok[..., None], np.maximum(a, b), -np.inf).reshape(Q, nb, blk, 2).max(2)
-    box = np.stack([lo[..., 0], hi[..., 0], lo[..., 1], hi[..., 1]], -1)
+    box = np.empty((Q, nb, 4), p.dtype)
+    for c in (0, 1):
+        lo = np.where(ok, np.minimum(a[..., c], b[..., c]), np.inf).reshape(Q, nb, blk)
+        hi = np.where(ok, np.maximum(a[..., c], b[..., c]), -np.inf).reshape(Q, nb, blk)
+        x0, x1 = lo[..., 0].copy(), hi[..., 0].copy()
+        for k in range(1, blk):  # min / max over the block, slice by slice (short axis)
+            np.minimum(x0, lo[..., k], out=x0)
+            np.maximum(x1, hi[..., k], out=x1)
+        box[..., 2 * c], box[..., 2 * c + 1] = x0, x1
     return a, b, ok, box
 
 
