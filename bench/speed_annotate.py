@@ -14,6 +14,8 @@ run long enough). Figures, in trajectories (agents) per second:
 ``annotate_nomap_trajectories_per_cpu_s``  the same per CPU second
 ``annotate_load_scenes_per_s``          reading scenes back from the Arrow dataset (for
                                         scale: ``nlcap annotate`` is bounded by this)
+``annotate_load_avg_1min``              the machine's 1-minute load average when the timing
+                                        ended (on a shared machine: how far to trust wall clock)
 """
 
 from __future__ import annotations
@@ -67,6 +69,8 @@ def run(quick: bool) -> dict[str, float]:
         "annotate_nomap_trajectories_per_cpu_s": round(agents / cn, 1),
         "annotate_load_scenes_per_s": round(len(scenes) / tl, 1),
         "annotate_workers": float(workers),
+        "annotate_load_avg_1min": round(os.getloadavg()[0], 2) if hasattr(os, "getloadavg")
+        else -1.0,
     }
 
 
