@@ -24,7 +24,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from .encoder import masked_softmax
+from .encoder import masked_softmax, prepare_mask
 
 
 class TokenEmbedding(nn.Module):
@@ -73,9 +73,17 @@ class LanguageContext(nn.Module):
 
     Valid tokens are moved to the front (stable) before encoding, so a masked token never
     feeds the LSTM that encodes a valid one, and the token axis is cut after the longest
-    description (M' <= M). Two exact shortcuts: without agent tokens the encoding is
-    computed once; with them, only the rows whose description names an agent are re-run.
+    description (M' <= M). Exact shortcuts (``fast``; False runs the plain computation, the
+    reference the tests compare against): the encoding is computed once in ``start``; at
+    each step only the rows (agent x sample) whose description names an agent are
+    re-encoded, and only from their first agent token on, starting from the LSTM state
+    the (unchanging) tokens before it leave (cached in ``start``); every LSTM runs with
+    the block-diagonal packing of :meth:`pack_weights`.
     """
+
+    #: False: re-encode every row over all its tokens at every step with the plain LSTM
+    #: (the definition; for tests and benchmarks)
+    fast: bool = True
 
     def __init__(self, embed_dim: int, token_hidden: int, decoder_hidden: int, max_agents: int,
                  attention_hidden: int = 4, dropout: float = 0.2, token_attention: bool = True,
@@ -93,37 +101,19 @@ class LanguageContext(nn.Module):
             self.score = nn.Linear(decoder_hidden, token_hidden, bias=False)
         self.out_dim = token_hidden
 
-    def encode(self, emb: torch.Tensor, packed: dict | None = None) -> torch.Tensor:
-        """LSTM over ``[..., M, E]`` token embeddings -> ``[..., M, C]``.
-
-        ``packed`` (from :meth:`pack_weights`) runs the same LSTM on k sequences per row
-        with block-diagonal weights: identical results (the off-diagonal blocks are exact
-        zeros), and on CPU several times faster for the tiny hidden sizes used here.
-        """
-        shape = emb.shape
-        x = emb.reshape(-1, shape[-2], shape[-1])
-        k = 1 if packed is None else packed["k"]
-        r, m, e = x.shape
-        if k <= 1 or r < 2 * k:
-            out, _ = self.token_encoder(x)
-        else:
-            pad = (-r) % k
-            if pad:
-                x = torch.cat([x, x.new_zeros(pad, m, e)], dim=0)
-            xr = x.reshape(-1, k, m, e).transpose(1, 2).reshape(-1, m, k * e)
-            out, _ = torch.func.functional_call(packed["module"], packed["weights"], (xr,))
-            c = self.token_encoder.hidden_size
-            out = out.reshape(-1, m, k, c).transpose(1, 2).reshape(-1, m, c)[:r]
-        return out.reshape(shape[:-1] + (out.shape[-1],))
-
-    def pack_weights(self, device: torch.device) -> dict | None:
-        """Block-diagonal weights for :meth:`encode` (None where packing does not pay:
-        not on CPU, or hidden sizes already large)."""
+    # ------------------------------------------------------------------ token LSTM
+    def pack_weights(self, device: torch.device) -> dict:
+        """Weights for :meth:`run` and :meth:`encode`: the token LSTM's, laid out
+        block-diagonally for ``k`` sequences per LSTM row (identical results: the
+        off-diagonal blocks are exact zeros; on CPU several times faster for the tiny hidden
+        sizes used here). ``k`` is 1 (the weights themselves) off CPU or where the sizes are
+        already large."""
         lstm = self.token_encoder
         h, e = lstm.hidden_size, lstm.input_size
-        k = max(1, (16 if torch.is_grad_enabled() else 32) // max(h, e))
+        k = max(1, 16 // max(h, e))
+        params = [lstm.weight_ih_l0, lstm.weight_hh_l0, lstm.bias_ih_l0, lstm.bias_hh_l0]
         if device.type != "cpu" or k <= 1:
-            return None
+            return {"k": 1, "weights": params}
         eye = torch.eye(k, dtype=lstm.weight_hh_l0.dtype, device=device)
 
         def blk(w, cols):  # [4H, cols] -> [4 * k * H, k * cols], gates grouped by type
@@ -133,16 +123,49 @@ class LanguageContext(nn.Module):
         def tile(b):
             return b.reshape(4, 1, h).expand(4, k, h).reshape(-1)
 
-        key = (k, h, e)
-        if getattr(self, "_packed_key", None) != key:  # a plain holder, not a submodule
-            object.__setattr__(self, "_packed_module",
-                               nn.LSTM(k * e, k * h, batch_first=True).to(device))
-            object.__setattr__(self, "_packed_key", key)
-        weights = {"weight_ih_l0": blk(lstm.weight_ih_l0, e),
-                   "weight_hh_l0": blk(lstm.weight_hh_l0, h),
-                   "bias_ih_l0": tile(lstm.bias_ih_l0), "bias_hh_l0": tile(lstm.bias_hh_l0)}
-        return {"k": k, "module": self._packed_module, "weights": weights}
+        return {"k": k, "weights": [blk(params[0], e), blk(params[1], h), tile(params[2]),
+                                    tile(params[3])]}
 
+    def run(self, x: torch.Tensor, packed: dict,
+            state: tuple[torch.Tensor, torch.Tensor] | None = None
+            ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """The token LSTM over ``x [L, R, E]`` (sequence first) from ``state`` (``h, c``,
+        each ``[R, C]``; zeros if None) with ``packed`` weights: outputs ``[L, R, C]`` and
+        the final ``h, c [R, C]``. R is padded to a multiple of k (the padding is cut)."""
+        k = packed["k"]
+        n, r, e = x.shape
+        c = self.token_encoder.hidden_size
+        pad = (-r) % k
+        if pad:
+            x = torch.cat([x, x.new_zeros(n, pad, e)], dim=1)
+            if state is not None:
+                state = tuple(torch.cat([s, s.new_zeros(pad, c)]) for s in state)
+        rows = (r + pad) // k
+        if state is None:
+            z = x.new_zeros(1, rows, k * c)
+            state = (z, z)
+        else:
+            state = tuple(s.reshape(1, rows, k * c) for s in state)
+        out, h, cc = torch.lstm(x.reshape(n, rows, k * e), state, packed["weights"], True, 1,
+                                0.0, torch.is_grad_enabled(), False, False)
+        out = out.reshape(n, r + pad, c)
+        h, cc = h.reshape(r + pad, c), cc.reshape(r + pad, c)
+        if pad:
+            out, h, cc = out[:, :r], h[:r], cc[:r]
+        return out, h, cc
+
+    def encode(self, emb: torch.Tensor, packed: dict | None = None) -> torch.Tensor:
+        """LSTM over ``[..., M, E]`` token embeddings -> ``[..., M, C]``; with ``packed``
+        (from :meth:`pack_weights`) through :meth:`run`, else the plain ``nn.LSTM``."""
+        shape = emb.shape
+        x = emb.reshape(-1, shape[-2], shape[-1])
+        if packed is None:
+            out, _ = self.token_encoder(x)
+        else:
+            out = self.run(x.transpose(0, 1), packed)[0].transpose(0, 1)
+        return out.reshape(shape[:-1] + (out.shape[-1],))
+
+    # ------------------------------------------------------------------ rollout
     def start(self, emb: torch.Tensor, mask: torch.Tensor, is_agent: torch.Tensor,
               agent_mask: torch.Tensor) -> dict:
         g, a, m, _ = emb.shape
@@ -156,47 +179,118 @@ class LanguageContext(nn.Module):
         emb_c = torch.gather(emb, 2, order.unsqueeze(-1).expand(g, a, mm, emb.shape[-1]))
         emb_c = emb_c * mask_c.unsqueeze(-1).to(emb.dtype)
         agent_c = torch.gather(is_agent, -1, order) & mask_c
+        fast = self.fast
+        packed = self.pack_weights(emb.device) if fast else None
         st = {"order": order, "m": m, "mask": mask_c, "emb": emb_c, "agent": agent_c,
-              "length": mask_c.sum(-1), "w_agent": None,
-              "packed": self.pack_weights(emb.device)}
-        st["enc"] = self.encode(emb_c, st["packed"])
+              "length": mask_c.sum(-1), "w_agent": None, "packed": packed, "dyn": None,
+              "softmax_mask": prepare_mask(mask_c.reshape(g * a, mm), emb.dtype)}
+        st["enc"] = self.encode(emb_c, packed)
         if self.agent_attention and bool(agent_c.any()):
             logits = self.agent_mlp(emb_c)[..., :a]  # [G, A, M, A]
             w = masked_softmax(logits, agent_mask[:, None, None, :])
             st["w_agent"] = w * agent_c.unsqueeze(-1).to(w.dtype)
-            # rows (agent x sample) whose description names an agent: only these change
-            rows = agent_c.any(-1).reshape(-1).nonzero().squeeze(-1)
-            st["rows"] = None if rows.numel() > 0.6 * g * a else rows
+            if fast:
+                st["dyn"] = self._suffixes(st)
+        # the projections of h_{t-1} that step needs, as one matrix: [agent_proj | score]
+        ws, bs = [], []
+        if st["w_agent"] is not None:
+            ws.append(self.agent_proj.weight)
+            bs.append(self.agent_proj.bias)
+        if self.token_attention:
+            ws.append(self.score.weight)
+            bs.append(self.score.weight.new_zeros(self.out_dim))
+        st["proj"] = (torch.cat(bs), torch.cat(ws).t()) if ws else None
         return st
+
+    def _suffixes(self, st: dict) -> dict:
+        """What :meth:`step` needs to re-encode the rows that name an agent from their first
+        agent token on. Rows (agent x sample) are sorted by suffix length (longest first)
+        and padded to a multiple of the packing factor with empty rows; ``emb [S, R, E]`` is
+        each suffix's embeddings (zeros past the suffix; the agent tokens' are replaced at
+        each step); the K agent tokens are at ``tok [K]`` in ``emb`` flattened to
+        ``[S * R, E]``, their agent-attention weights ``tok_w [K, 1, A]``; ``tok_rows [K * A]`` the decoder rows
+        (agent x sample) of each token's group; ``h, c [R, C]`` is the LSTM state
+        before the first agent token, ``dest [S * R]`` where each output lands in the
+        flattened ``[G * A * M' + 1, C]`` encoding (the last row takes the padding) and
+        ``enc`` that encoding with the unchanging outputs in place."""
+        emb_c, agent_c, w_agent, packed = st["emb"], st["agent"], st["w_agent"], st["packed"]
+        g, a, mm, e = emb_c.shape
+        r, dev = g * a, emb_c.device
+        agent_f = agent_c.reshape(r, mm)
+        rows = agent_f.any(-1).nonzero().squeeze(-1)
+        p0 = agent_f.index_select(0, rows).to(torch.int8).argmax(-1)  # first agent token
+        s = st["length"].reshape(r).index_select(0, rows) - p0  # suffix lengths (>= 1)
+        srt = torch.argsort(s, descending=True, stable=True)
+        rows, p0, s = rows[srt], p0[srt], s[srt]
+        n = int(s[0])
+        j = torch.arange(n, device=dev).unsqueeze(1)
+        valid = j < s  # [S, R]
+        flat = rows * mm + (p0 + j).clamp(max=mm - 1)  # [S, R] into [G * A * M']
+        x = emb_c.reshape(r * mm, e)[flat] * valid.unsqueeze(-1).to(emb_c.dtype)
+        dest = torch.where(valid, flat, torch.full_like(flat, r * mm))
+        k, c = packed["k"], self.token_encoder.hidden_size
+        pad = (-rows.numel()) % k
+        if pad:
+            x = torch.cat([x, x.new_zeros(n, pad, e)], dim=1)
+            dest = torch.cat([dest, dest.new_full((n, pad), r * mm)], dim=1)
+        rp = rows.numel() + pad
+        tj, ti = (valid & agent_f.reshape(-1)[flat]).nonzero(as_tuple=True)  # agent tokens
+        src = flat[tj, ti]
+        tok_w = w_agent.reshape(r * mm, 1, a).index_select(0, src)
+        # the decoder-state rows (agent x sample) of each token's group
+        tok_rows = torch.div(src, a * mm, rounding_mode="floor").unsqueeze(1) * a + \
+            torch.arange(a, device=dev)
+        h = x.new_zeros(rp, c)
+        cc = x.new_zeros(rp, c)
+        seqs = emb_c.reshape(r, mm, e)
+        for p in torch.unique(p0).tolist():  # the state before the first agent token
+            if p == 0:
+                continue
+            sel = (p0 == p).nonzero().squeeze(-1)
+            _, hb, cb = self.run(seqs[rows[sel], :p].transpose(0, 1), packed)
+            h, cc = h.index_copy(0, sel, hb), cc.index_copy(0, sel, cb)
+        enc = torch.cat([st["enc"].reshape(r * mm, -1), x.new_zeros(1, c)])
+        return {"emb": x.reshape(n * rp, e), "shape": (n, rp, e), "tok": tj * rp + ti,
+                "tok_rows": tok_rows.reshape(-1), "tok_w": tok_w, "h": h, "c": cc, "dest": dest.reshape(-1),
+                "enc": enc}
 
     def step(self, st: dict, h_prev: torch.Tensor, agent_mask: torch.Tensor
              ) -> tuple[torch.Tensor, torch.Tensor]:
-        g, a, _ = h_prev.shape
+        g, a, hs = h_prev.shape
         enc = st["enc"]
+        c = enc.shape[-1]
+        r, mm = g * a, enc.shape[2]
+        proj = None
+        if st["proj"] is not None:
+            proj = torch.addmm(st["proj"][0], h_prev.reshape(r, hs), st["proj"][1])
         if st["w_agent"] is not None:
             # y'_m = W (sum_k w_mk h_{t-1}^k) + b = sum_k w_mk (W h_{t-1}^k + b) for agent
             # tokens (their weights sum to 1): project first, then mix
-            hp = self.agent_proj(h_prev)  # [G, A, E]
-            mix = torch.bmm(st["w_agent"].reshape(g, -1, a), hp).reshape(st["emb"].shape)
-            emb = torch.where(st["agent"].unsqueeze(-1), mix, st["emb"])
-            rows = st["rows"]
-            if rows is None:
-                enc = self.encode(emb, st["packed"])
-            else:  # re-encode only the rows with agent tokens; the others are unchanged
-                flat = emb.reshape(g * a, *emb.shape[2:])
-                enc = enc.reshape(g * a, *enc.shape[2:]).index_copy(
-                    0, rows, self.encode(flat.index_select(0, rows), st["packed"]))
-                enc = enc.reshape(g, a, *enc.shape[1:])
+            e = st["emb"].shape[-1]
+            hp = proj[:, :e]  # [G * A, E]
+            d = st["dyn"]
+            if d is not None:
+                hk = hp.index_select(0, d["tok_rows"]).reshape(-1, a, e)
+                mix = torch.bmm(d["tok_w"], hk).squeeze(1)  # [K, E]
+                x = d["emb"].index_copy(0, d["tok"], mix).reshape(d["shape"])
+                out = self.run(x, st["packed"], (d["h"], d["c"]))[0]
+                enc = d["enc"].index_copy(0, d["dest"], out.reshape(-1, c))[:-1]
+            else:
+                mix = torch.bmm(st["w_agent"].reshape(g, -1, a), hp.reshape(g, a, e))
+                emb = torch.where(st["agent"].unsqueeze(-1), mix.reshape(st["emb"].shape),
+                                  st["emb"])
+                enc = self.encode(emb)
+        enc = enc.reshape(r, mm, c)
         if self.token_attention:
-            q = self.score(h_prev)  # [G, A, C]
-            scores = (enc @ q.unsqueeze(-1)).squeeze(-1)  # [G, A, M]
-            alpha = masked_softmax(scores, st["mask"])
+            q = proj[:, -c:]  # [G * A, C]
+            scores = torch.bmm(enc, q.unsqueeze(-1)).squeeze(-1)  # [G * A, M']
+            alpha = masked_softmax(scores, st["softmax_mask"])
         else:
-            last = (st["length"] - 1).clamp(min=0)
-            alpha = nn.functional.one_hot(last, enc.shape[2]).to(enc.dtype)
-            alpha = alpha * (st["length"] > 0).unsqueeze(-1).to(enc.dtype)
-        ctx = (alpha.unsqueeze(-2) @ enc).squeeze(-2)
-        return ctx, alpha
+            length = st["length"].reshape(r)
+            alpha = nn.functional.one_hot((length - 1).clamp(min=0), mm).to(enc.dtype)
+            alpha = alpha * (length > 0).unsqueeze(-1).to(enc.dtype)
+        ctx = torch.bmm(alpha.unsqueeze(1), enc).squeeze(1)
+        return ctx.reshape(g, a, c), alpha.reshape(g, a, mm)
 
     @staticmethod
     def uncompact(st: dict, x: torch.Tensor, dim: int) -> torch.Tensor:
@@ -232,8 +326,7 @@ class TrajectoryDecoder(nn.Module):
         # the state [x/s, y/s, dx, dy] enters the LSTM as is (its input projection is the
         # embedding), or through a ReLU layer of state_dim units when state_dim > 0
         self.state = nn.Sequential(nn.Linear(4, state_dim), nn.ReLU()) if state_dim else None
-        # an nn.LSTM stepped one step at a time: on CPU its fused kernel is about twice as
-        # fast as nn.LSTMCell at these sizes
+        # an nn.LSTM stepped one step at a time (see forward for the kernels)
         self.cell = nn.LSTM((state_dim or 4) + context.out_dim, hidden)
         self.out = nn.Linear(hidden, 2)
         with torch.no_grad():
@@ -243,19 +336,33 @@ class TrajectoryDecoder(nn.Module):
     def forward(self, h0: torch.Tensor, z: torch.Tensor, v0: torch.Tensor, agent_mask: torch.Tensor,
                 ctx_state) -> tuple[torch.Tensor, list[torch.Tensor] | None]:
         g, a, _ = h0.shape
-        hsz = self.cell.hidden_size
-        h = torch.tanh(self.init_h(torch.cat([h0, z], dim=-1))).reshape(1, g * a, hsz)
+        r, hsz = g * a, self.cell.hidden_size
+        h = torch.tanh(self.init_h(torch.cat([h0, z], dim=-1))).reshape(r, hsz)
         c = torch.zeros_like(h)
-        v0 = v0.reshape(g * a, 2)
+        v0 = v0.reshape(r, 2)
         disp, pos = v0, torch.zeros_like(v0)
+        vb = v0 + self.out.bias  # disp = v0 + out(h) = (v0 + b) + W h
+        wout = self.out.weight.t()
+        cell = [self.cell.weight_ih_l0, self.cell.weight_hh_l0, self.cell.bias_ih_l0,
+                self.cell.bias_hh_l0]
+        # the same LSTM step either way: under autograd the LSTMCell kernel's backward is
+        # faster at training batch sizes, without it the fused nn.LSTM kernel
+        grad = torch.is_grad_enabled()
         out, weights = [], []
         for _ in range(self.future_steps):
             ctx, w = self.context.step(ctx_state, h.reshape(g, a, hsz), agent_mask)
-            st = torch.cat([pos / self.scale, disp], -1)
-            x = torch.cat([st if self.state is None else self.state(st),
-                           ctx.reshape(g * a, -1)], dim=-1)
-            y, (h, c) = self.cell(x.unsqueeze(0), (h, c))
-            disp = v0 + self.out(y[0])
+            if self.state is None:
+                x = torch.cat([pos / self.scale, disp, ctx.reshape(r, -1)], dim=-1)
+            else:
+                x = torch.cat([self.state(torch.cat([pos / self.scale, disp], -1)),
+                               ctx.reshape(r, -1)], dim=-1)
+            if grad:
+                h, c = torch.lstm_cell(x, (h, c), *cell)
+            else:
+                _, h, c = torch.lstm(x.unsqueeze(0), (h.unsqueeze(0), c.unsqueeze(0)), cell,
+                                     True, 1, 0.0, False, False, False)
+                h, c = h[0], c[0]
+            disp = torch.addmm(vb, h, wout)
             pos = pos + disp
             out.append(pos)
             if w is not None:

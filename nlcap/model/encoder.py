@@ -15,6 +15,7 @@ Shapes: B scenes, A agent slots, Tp past steps, L lanes, P points per lane, D si
 from __future__ import annotations
 
 import math
+from typing import NamedTuple
 
 import torch
 import torch.nn.functional as F
@@ -23,20 +24,35 @@ from torch import nn
 NEG = -1e9  # logit for masked entries: exp() underflows to exactly 0 in float32
 
 
-def masked_softmax(scores: torch.Tensor, mask: torch.Tensor, dim: int = -1) -> torch.Tensor:
+class PreparedMask(NamedTuple):
+    """A mask made ready for :func:`masked_softmax` once, for a mask that serves many calls
+    (see :func:`prepare_mask`)."""
+
+    off: torch.Tensor  # bool, True where masked
+    on: torch.Tensor  # the mask as 0/1 in the scores' dtype
+
+
+def prepare_mask(mask: torch.Tensor, dtype: torch.dtype = torch.float32) -> PreparedMask:
+    mask = mask.bool()
+    return PreparedMask(~mask, mask.to(dtype))
+
+
+def masked_softmax(scores: torch.Tensor, mask: torch.Tensor | PreparedMask,
+                   dim: int = -1) -> torch.Tensor:
     """Softmax over ``dim`` restricted to ``mask``; rows with nothing valid give all zeros.
 
     Masked entries get weight exactly 0 (so their values cannot leak), and no NaN appears
     even when a whole row is masked. Written out rather than ``torch.softmax``: for the
     short rows here it is several times faster on CPU, and it never feeds ``exp`` the huge
     negative numbers that send it down a slow path (exponents are clamped at -80, where a
-    weight is below 2e-35 of the largest).
+    weight is below 2e-35 of the largest). ``mask`` may come from :func:`prepare_mask`.
     """
-    mask = mask.bool()
-    top = scores.masked_fill(~mask, NEG).amax(dim=dim, keepdim=True)
-    top = torch.where(top > NEG / 2, top, torch.zeros_like(top)).detach()
-    x = (scores - top).masked_fill(~mask, 0.0).clamp(min=-80.0)
-    e = torch.exp(x) * mask.to(scores.dtype)
+    if not isinstance(mask, PreparedMask):
+        mask = prepare_mask(mask, scores.dtype)
+    top = scores.masked_fill(mask.off, NEG).amax(dim=dim, keepdim=True)
+    top = torch.where(top > NEG / 2, top, 0.0).detach()
+    x = (scores - top).masked_fill(mask.off, 0.0).clamp(min=-80.0)
+    e = torch.exp(x) * mask.on
     return e / e.sum(dim=dim, keepdim=True).clamp_min(1e-30)
 
 

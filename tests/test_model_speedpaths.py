@@ -1,0 +1,235 @@
+"""The language decoder's fast paths against the plain computation they replace.
+
+:class:`nlcap.model.decoder.LanguageContext` (``fast = True``) encodes the description once,
+re-encodes at each step only the rows that name an agent and only from their first agent
+token on (from the cached LSTM state before it), with block-diagonally packed LSTM weights;
+``fast = False`` re-runs the plain token LSTM over every row and token at every step (the
+model's definition). Both must give the same outputs and gradients up to float rounding,
+for agent tokens at every position (first valid token included), several agent tokens,
+empty and all-``<pad>`` descriptions, holes, content after ``<eos>``, descriptions of every
+length and padded agent slots.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from nlcap.data import collate
+from nlcap.model import NlcapConfig, NlcapModel
+from nlcap.model.decoder import LanguageContext
+from nlcap.vocab.base import SyntheticVocabulary
+
+VOCAB = SyntheticVocabulary()
+TP, TF, M = 6, 8, 10
+
+
+@pytest.fixture(autouse=True, scope="module")
+def one_thread():
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+@pytest.fixture
+def reference(monkeypatch):
+    """Call to switch the language decoder to its plain computation (undone after the test)."""
+    return lambda: monkeypatch.setattr(LanguageContext, "fast", False)
+
+
+def ids(*words, bos=True, eos=True) -> list[int]:
+    out = ([VOCAB.bos_id] if bos else []) + [VOCAB.stoi[w] if w in VOCAB.stoi else w
+                                              for w in words] + ([VOCAB.eos_id] if eos else [])
+    return (out + [VOCAB.pad_id] * M)[:M]
+
+
+PAD = VOCAB.pad_id
+#: descriptions per agent slot, 4 slots per scene (slots beyond a scene's agents are padded)
+DESCRIPTIONS = [
+    [ids("Follow", "Agent#2"), ids("Agent#1"), ids(), ids("TurnLeft")],
+    [ids("TurnLeft", "Follow", "Agent#3", "Yield", "Agent#1", "Stop"), [PAD] * M,
+     ids("Agent#2", "Stop", bos=False),  # an agent token as the first valid token
+     ids("Yield", "Agent#4")],
+    [ids("Follow", "Agent#2", "Agent#3", "Agent#1", "Follow", "Agent#2", "Agent#4", "Agent#1",
+         "Agent#3", eos=False)[:M],  # no <eos>, full length, agent tokens throughout
+     [VOCAB.bos_id, PAD, VOCAB.stoi["Follow"], PAD, VOCAB.stoi["Agent#1"], VOCAB.eos_id]
+     + [PAD] * 4,  # holes
+     ids("Stop") [:3] + [VOCAB.stoi["Agent#1"], VOCAB.stoi["Follow"]] + [PAD] * 5,  # after <eos>
+     ids("SlowDown", "Stop", "Follow", "Agent#1")],
+    [ids("MoveFast"), ids("Follow", "Agent#1"), ids("LaneKeep", "Yield", "Agent#2"),
+     ids("Stop")],
+]
+
+
+def scene(i: int, n_agents: int):
+    from nlcap.scene import Lane, Scene
+
+    rng = np.random.default_rng(i)
+    t = TP + TF
+    pos = np.cumsum(rng.normal(0.6, 0.3, (n_agents, t, 2)), axis=1) + rng.normal(0, 6, (n_agents, 1, 2))
+    d = np.diff(pos, axis=1)
+    head = np.concatenate([np.arctan2(d[:, :1, 1], d[:, :1, 0]), np.arctan2(d[..., 1], d[..., 0])], 1)
+    lanes = tuple(Lane(f"l{k}", np.stack([np.linspace(-30, 30, 6), np.full(6, 3.5 * k)], -1))
+                  for k in range(3))
+    return Scene(scenario_id=f"s{i}", source="test", dt=0.1, n_past=TP,
+                 track_ids=tuple(f"v{k}" for k in range(n_agents)),
+                 agent_types=("vehicle",) * n_agents, positions=pos.astype(np.float32),
+                 heading=head, velocity=np.zeros((n_agents, t, 2), np.float32),
+                 valid=np.ones((n_agents, t), bool), lanes=lanes)
+
+
+def config(variant: str = "ours", **kw) -> NlcapConfig:
+    base = dict(future_steps=TF, past_steps=TP, max_lanes=4, lane_points=6, lanes_per_agent=3,
+                map_dim=8, map_heads=2, agent_hidden=8, agent_out=8, gnn_layers=1, noise_dim=4,
+                decoder_hidden=8, discriminator_hidden=8, attention_hidden=4, dropout=0.0,
+                n_samples=3, max_tokens=M)
+    base.update(kw)
+    return NlcapConfig.for_vocabulary(VOCAB, variant, **base)
+
+
+def model(variant: str = "ours", **kw) -> NlcapModel:
+    torch.manual_seed(0)
+    m = NlcapModel(config(variant, **kw), vocab=VOCAB)
+    with torch.no_grad():  # every parameter random (some start at zero, e.g. output biases)
+        for p in m.parameters():
+            p.add_(torch.randn_like(p) * 0.3)
+    return m
+
+
+@pytest.fixture(scope="module")
+def batch():
+    n_agents = [4, 3, 4, 2]  # scenes 1 and 3 have padded slots (with descriptions in them)
+    scenes = [scene(i, n) for i, n in enumerate(n_agents)]
+    return collate(scenes, config().batch_config(), [np.array(d) for d in DESCRIPTIONS])
+
+
+def gen(seed=0):
+    return torch.Generator().manual_seed(seed)
+
+
+def close(a, b, what, atol=1e-5, rtol=1e-4):
+    assert a.shape == b.shape, what
+    assert torch.allclose(a, b, atol=atol, rtol=rtol), \
+        f"{what}: max abs diff {float((a - b).abs().max()):.3g}"
+
+
+def outputs(m, batch, **kw):
+    with torch.no_grad():
+        o = m(batch, 3, generator=gen(), **kw)
+    return o
+
+
+def test_descriptions_cover_the_cases(batch):
+    tok = batch.tokens
+    agent = torch.isin(tok, torch.tensor(VOCAB.agent_token_ids))
+    from nlcap.model.sentence import description_mask
+
+    readable = description_mask(tok, VOCAB.pad_id, VOCAB.eos_id) & batch.agent_mask.unsqueeze(-1)
+    # first agent token at many compacted positions (0 = first valid token)
+    comp = torch.cumsum(readable.long(), -1) - 1
+    first = {int(comp[b, a][agent[b, a] & readable[b, a]].min())
+             for b in range(tok.shape[0]) for a in range(tok.shape[1])
+             if bool((agent[b, a] & readable[b, a]).any())}
+    assert {0, 1, 2, 3, 4} <= first
+    lengths = set(readable.sum(-1)[batch.agent_mask].tolist())
+    assert {0, 2, 3, 4, 6, 8, 10} <= lengths
+    assert bool((~batch.agent_mask).any())
+
+
+@pytest.mark.parametrize("variant", ["ours", "ours_no_agent_attention", "ours_no_attention"])
+def test_fixed_descriptions_same_outputs(variant, batch, reference):
+    m = model(variant).eval()
+    fast = outputs(m, batch, descriptions=batch.tokens)
+    reference()
+    ref = outputs(m, batch, descriptions=batch.tokens)
+    close(fast.trajectories, ref.trajectories, "trajectories")
+    close(fast.token_attention, ref.token_attention, "token attention", atol=1e-6)
+    if ref.agent_attention is not None:
+        close(fast.agent_attention, ref.agent_attention, "agent attention", atol=1e-6)
+
+
+def test_agent_attention_without_token_attention(batch, reference):
+    m = model("ours", token_attention=False, agent_attention=True).eval()
+    fast = outputs(m, batch, descriptions=batch.tokens)
+    reference()
+    ref = outputs(m, batch, descriptions=batch.tokens)
+    close(fast.trajectories, ref.trajectories, "trajectories")
+
+
+def test_sampled_descriptions_same_outputs(batch, reference):
+    m = model().eval()
+    fast = outputs(m, batch)
+    reference()
+    ref = outputs(m, batch)
+    assert torch.equal(fast.token_ids, ref.token_ids)
+    close(fast.trajectories, ref.trajectories, "trajectories")
+    close(fast.token_attention, ref.token_attention, "token attention", atol=1e-6)
+
+
+def grads(m, batch, **kw):
+    m.train()
+    m.zero_grad()
+    lo = m.compute_losses(batch, 3, generator=gen(3), **kw)
+    lo.total.backward()
+    return lo.total.detach(), {k: p.grad.clone() for k, p in m.named_parameters()
+                               if p.grad is not None}
+
+
+@pytest.mark.parametrize("teacher", [0.0, 1.0])
+def test_training_losses_and_gradients_match(teacher, batch, reference):
+    """The generator's losses and every parameter's gradient; teacher=1 decodes the batch's
+    descriptions, teacher=0 the sampled ones (gradient through the straight-through
+    one-hots into the sentence generator)."""
+    m = model(teacher_forcing=teacher)
+    loss, g = grads(m, batch)
+    reference()
+    loss_ref, g_ref = grads(m, batch)
+    close(loss, loss_ref, "loss")
+    assert g.keys() == g_ref.keys()
+    assert any(k.startswith("decoder.context.token_encoder") for k in g)
+    assert any(k.startswith("decoder.context.agent_") for k in g)
+    for k in g:
+        scale = float(g_ref[k].abs().max())
+        close(g[k], g_ref[k], f"gradient of {k}", atol=1e-5 * max(1.0, scale))
+
+
+@pytest.mark.parametrize("embed,hidden", [(4, 4), (3, 5), (16, 16)])
+def test_language_context_direct(embed, hidden, reference):
+    """start/step on random inputs (packing factors 4, 3 and 1; 37 x 3 rows: not a multiple
+    of the factor): contexts and weights over several steps, and gradients of all inputs
+    and parameters."""
+    torch.manual_seed(1)
+    g, a, m, hd = 37, 3, 7, 6
+    ctx = LanguageContext(embed, hidden, hd, 4, dropout=0.0)
+    emb = torch.randn(g, a, m, embed, requires_grad=True)
+    mask = torch.rand(g, a, m) < 0.7
+    mask[0] = False  # rows with nothing to read
+    is_agent = torch.rand(g, a, m) < 0.3
+    agent_mask = torch.rand(g, a) < 0.8
+    agent_mask[:, 0] = True
+    hs = [torch.randn(g, a, hd, requires_grad=True) for _ in range(4)]
+    wc = torch.randn(g, a, hidden)
+
+    def run():
+        st = ctx.start(emb, mask, is_agent, agent_mask)
+        res = [ctx.step(st, h, agent_mask) for h in hs]
+        loss = sum((c * wc).sum() + (w * torch.arange(w.shape[-1])).sum() for c, w in res)
+        ctx.zero_grad()
+        for t in [emb] + hs:
+            t.grad = None
+        loss.backward()
+        return ([c.detach() for c, _ in res], [ctx.uncompact(st, w.detach(), 2) for _, w in res],
+                [emb.grad.clone()] + [h.grad.clone() for h in hs],
+                [p.grad.clone() for p in ctx.parameters()])
+
+    with torch.no_grad():
+        assert ctx.pack_weights(emb.device)["k"] == max(1, 16 // max(embed, hidden))
+    fast = run()
+    reference()
+    ref = run()
+    for what, xs, ys in zip(("context", "weights", "input gradient", "parameter gradient"),
+                            fast, ref):
+        for x, y in zip(xs, ys):
+            close(x, y, what, atol=1e-5 * max(1.0, float(y.abs().max())))
