@@ -320,7 +320,7 @@ def _unrecorded_yields(scene, junc, a: int, ahead: set[str]) -> list[int]:
     sumo.py records a yield when the target *enters* a junction, to foes that entered
     before it, and only entries inside the window; so it misses (1) a target waiting
     inside a junction (SUMO's internal waiting point of a left turn) for a foe that enters
-    after the target did, and (2) a target that ends the window on a lane leading into a
+    after the target did or at the same step, and (2) a target that ends the window on a lane leading into a
     junction (``ahead``: waiting at the stop line) which another agent crosses in the
     window: its entry, and the record, come after the window.
     """
@@ -332,7 +332,9 @@ def _unrecorded_yields(scene, junc, a: int, ahead: set[str]) -> list[int]:
         for ek, xk, _d, jk, *_ in junc[k]:
             if xk <= t0 - YIELD_PAST:
                 continue
-            inside = any(ja == jk and ea < ek <= xa and xa > t0
+            # a foe entering at the target's own entry step counts too: sumo.py keeps only
+            # foes that entered strictly before the target (s_o < s_t)
+            inside = any(ja == jk and ea <= ek <= xa and xa > t0
                          for ea, xa, _da, ja, *_ in junc[a])
             entered = any(ja == jk for _e, _x, _da, ja, *_ in junc[a])
             if inside or (jk in ahead and not entered):

@@ -378,6 +378,11 @@ def test_bench_yield_truth_rules():
                                          {"junctions": jun(35, 49), "yields": []}])
     pos, dc = F.truth(sc, cfg)[0]
     assert ("Yield", 1) in dc and ("Yield", 1) not in pos
+    # ... or at the target's own entry step (sumo.py keeps only foes with s_o < s_t)
+    sc = _sumo_scene([a, cross], lanes, [{"junctions": jun(25, 49), "yields": []},
+                                         {"junctions": jun(25, 49), "yields": []}])
+    pos, dc = F.truth(sc, cfg)[0]
+    assert ("Yield", 1) in dc and ("Yield", 1) not in pos
     # ... but a foe that passed J before the target arrived, unrecorded, is a true negative
     sc = _sumo_scene([a, cross], lanes, [{"junctions": jun(25, 49), "yields": []},
                                          {"junctions": jun(5, 20), "yields": []}])
