@@ -233,3 +233,43 @@ def test_language_context_direct(embed, hidden, reference):
                             fast, ref):
         for x, y in zip(xs, ys):
             close(x, y, what, atol=1e-5 * max(1.0, float(y.abs().max())))
+
+
+def plain_map_encoder(enc, lanes_local, lane_attr, lane_mask):
+    """MapEncoder.forward written the plain way: segment layer on [start, end, attributes],
+    second layer on [h, max h] per segment, ReLU, max over segments, nn.MultiheadAttention."""
+    b, a, k, p, _ = lanes_local.shape
+    x = lanes_local / enc.scale
+    seg = torch.cat([x[..., :-1, :], x[..., 1:, :],
+                     lane_attr.unsqueeze(-2).expand(b, a, k, p - 1, lane_attr.shape[-1])], -1)
+    h = torch.relu(enc.seg1(seg))
+    w2 = torch.cat([enc.seg2.weight, enc.seg2_pool.weight], 1)  # W [h, max h]
+    hh = torch.cat([h, h.amax(-2, keepdim=True).expand_as(h)], -1)
+    lane = torch.relu(hh @ w2.T + enc.seg2.bias).amax(-2) * lane_mask.unsqueeze(-1)
+    lane = torch.cat([enc.null.expand(b, a, 1, enc.dim), lane], dim=2)
+    mask = torch.cat([torch.ones_like(lane_mask[..., :1]), lane_mask], dim=-1)
+    flat = lane.reshape(b * a, k + 1, enc.dim)
+    out, _ = enc.attn(flat, flat, flat, key_padding_mask=~mask.reshape(b * a, k + 1),
+                      need_weights=False)
+    out = enc.norm(flat + out).reshape(b, a, k + 1, enc.dim)
+    return out * mask.unsqueeze(-1), mask
+
+
+def test_map_encoder_matches_the_plain_computation():
+    from nlcap.model.encoder import MapEncoder
+
+    torch.manual_seed(2)
+    enc = MapEncoder(dim=8, attr_dim=4, heads=2)
+    lanes = (torch.randn(3, 2, 5, 6, 2) * 20).requires_grad_(True)
+    attr = torch.randn(3, 2, 5, 4)
+    mask = torch.rand(3, 2, 5) < 0.7
+    mask[0, 0] = False  # an agent with no lane at all
+    res = []
+    for f in (enc, lambda *x: plain_map_encoder(enc, *x)):
+        enc.zero_grad()
+        lanes.grad = None
+        out, m = f(lanes, attr, mask)
+        (out * torch.linspace(-1, 1, out.shape[-1])).sum().backward()
+        res.append([out.detach(), lanes.grad.clone()] + [p.grad.clone() for p in enc.parameters()])
+    for x, y in zip(*res):
+        close(x, y, "map encoder output/gradient", atol=1e-5 * max(1.0, float(y.abs().max())))

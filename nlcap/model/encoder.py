@@ -156,16 +156,30 @@ class MapEncoder(nn.Module):
         h += (lane_attr @ w[:, 4:].T + self.seg1.bias).unsqueeze(-2)
         h = h.relu_()  # [B, A, K, P-1, D]
         pooled = self.seg2_pool(h.amax(dim=-2)) + self.seg2.bias  # [B, A, K, D]
-        h = h @ self.seg2.weight.T
-        h += pooled.unsqueeze(-2)
-        lane = h.relu_().amax(dim=-2) * lane_mask.unsqueeze(-1).to(h.dtype)  # [B, A, K, D]
+        # max_i relu(W h_i + p) = relu(max_i (W h_i) + p): p is the same for every segment
+        # of a lane (and x -> relu(x + p) is monotone), so add and relu after the max
+        lane = (h @ self.seg2.weight.T).amax(dim=-2)
+        lane = (lane + pooled).relu_() * lane_mask.unsqueeze(-1).to(h.dtype)  # [B, A, K, D]
         lane = torch.cat([self.null.expand(b, a, 1, self.dim), lane], dim=2)
         mask = torch.cat([torch.ones_like(lane_mask[..., :1]), lane_mask], dim=-1)  # [B, A, K+1]
         flat = lane.reshape(b * a, k + 1, self.dim)
-        out, _ = self.attn(flat, flat, flat, key_padding_mask=~mask.reshape(b * a, k + 1),
-                           need_weights=False)
+        out = self._attend(flat, mask.reshape(b * a, k + 1))
         out = self.norm(flat + out).reshape(b, a, k + 1, self.dim)
         return out * mask.unsqueeze(-1).to(out.dtype), mask
+
+    def _attend(self, x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+        """``self.attn(x, x, x, key_padding_mask=~mask, need_weights=False)`` through ``scaled_dot_product_attention`` with the module's weights, about twice as
+        fast on CPU at these sizes. ``mask [N, L]``: True where a key is valid (the null
+        lane always is)."""
+        att = self.attn
+        n, length, d = x.shape
+        heads = att.num_heads
+        q, k, v = F.linear(x, att.in_proj_weight, att.in_proj_bias).split(d, dim=-1)
+        split = lambda t: t.reshape(n, length, heads, d // heads).transpose(1, 2)  # noqa: E731
+        o = F.scaled_dot_product_attention(split(q), split(k), split(v),
+                                           attn_mask=mask[:, None, None, :],
+                                           dropout_p=att.dropout if self.training else 0.0)
+        return att.out_proj(o.transpose(1, 2).reshape(n, length, d))
 
 
 def nearest_lanes(lanes: torch.Tensor, lane_mask: torch.Tensor, lane_attr: torch.Tensor,
