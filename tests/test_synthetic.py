@@ -400,6 +400,38 @@ def test_bench_yield_truth_rules():
         assert (("Yield", 1) in dc) is ahead and ("Yield", 1) not in pos
 
 
+def test_sumo_records_yield_at_internal_waiting_point():
+    """sumo.py: a left turn waiting at the end of the first part of its split internal lane
+    (SUMO's internal junction) gives way to a vehicle on a foe lane of that waiting point;
+    recorded at the step the foe is first seen there. No record when it did not slow, or for
+    a vehicle on a lane that is not a foe of the waiting point."""
+    from nlcap.sources import sumo as S
+
+    pts = np.array([[0.0, 0.0], [1.0, 0.0]], np.float32)
+    ids = [":J_2_0", ":J_12_0", ":J_7_0", ":J_9_0"]
+    lanes = [Lane(x, pts, is_intersection=True) for x in ids]
+    z = np.zeros((0, 2))
+    net = S.NetInfo(lanes, {x: k for k, x in enumerate(ids)}, {}, {},
+                    {x: ("J", "left", 2) for x in ids}, {}, z, z, np.zeros(0, np.int64),
+                    wait_foes={":J_2_0": {":J_7_0"}})
+    n = 40
+
+    def chunk(speed0):
+        lane = np.full((3, n), -1, np.int64)
+        lane[0, 5:21], lane[0, 21:30] = 0, 1  # waits on the first part, then turns
+        lane[1, 10:16] = 2  # a foe passes the waiting point
+        lane[2, 8:14] = 3  # a vehicle on a lane that is not a foe of it
+        speed = np.full((3, n), 8.0)
+        speed[0, 5:21] = speed0
+        f = np.zeros((3, n))
+        return S.Chunk("grid", "priority", 0, net, ["t", "foe", "other"], ["car"] * 3, f, f, f,
+                       speed, lane, np.full((3, n), -1), np.ones((3, n), bool))
+
+    slow = np.linspace(6.0, 0.0, 16)
+    assert S.chunk_events(chunk(slow)).yields[0] == [(10, 1)]
+    assert S.chunk_events(chunk(np.full(16, 8.0))).yields[0] == []
+
+
 # ------------------------------------------------------------------------ the chain
 def many_scenes(n=40, seed=0):
     rng = np.random.default_rng(seed)

@@ -184,6 +184,9 @@ class NetInfo:
     seg_a: np.ndarray = field(repr=False)  # [K, 2] start of every lane segment
     seg_b: np.ndarray = field(repr=False)  # [K, 2] its end
     seg_lane: np.ndarray = field(repr=False)  # [K] lane index of each segment
+    # first part of a split internal lane (a left turn's internal waiting point) -> the foe
+    # internal lanes of that internal junction (its intLanes)
+    wait_foes: dict[str, set[str]] = field(default_factory=dict, repr=False)
 
     def lanes_near(self, p: np.ndarray, radius: float) -> np.ndarray:
         """Indices of the lanes with a segment within ``radius`` of point ``p``."""
@@ -237,8 +240,14 @@ def read_net(path: Path) -> NetInfo:
     # internal lanes -> (junction, dir, link index); link index = position in intLanes
     internal: dict[str, tuple[str, str, int]] = {}
     must_yield: dict[str, set[tuple[int, int]]] = {}
+    wait_foes: dict[str, set[str]] = {}
     for j in root.iter("junction"):
         if j.get("type") == "internal":  # internal junctions (waiting points inside a junction)
+            # incLanes: the internal lane that waits here first, then foe incoming lanes;
+            # intLanes: the foe internal lanes it waits for
+            inc = (j.get("incLanes") or "").split()
+            if inc and inc[0].startswith(":"):
+                wait_foes[inc[0]] = set((j.get("intLanes") or "").split())
             continue
         jid = j.get("id")
         ints = (j.get("intLanes") or "").split()
@@ -285,7 +294,8 @@ def read_net(path: Path) -> NetInfo:
     else:
         seg_a = seg_b = np.zeros((0, 2))
         seg_lane = np.zeros(0, np.int64)
-    return NetInfo(lanes, index, edge_of, num_of, internal, must_yield, seg_a, seg_b, seg_lane)
+    return NetInfo(lanes, index, edge_of, num_of, internal, must_yield, seg_a, seg_b, seg_lane,
+                   wait_foes=wait_foes)
 
 
 # ----------------------------------------------------------------------------- simulation
@@ -420,7 +430,9 @@ class Events:
     lane_changes: list[list[tuple[int, str]]]
     junctions: list[list[tuple[int, int, str, str, int]]]  # enter, exit, dir, junction, link
     stops: list[list[tuple[int, int]]]
-    yields: list[list[tuple[int, int]]]  # (step entered, other vehicle index)
+    yields: list[list[tuple[int, int]]]  # (step, other vehicle index): the step it entered
+    #   the junction, or for a wait at an internal waiting point the step the foe is first
+    #   seen on a foe lane of it
 
 
 def _runs(mask: np.ndarray) -> list[tuple[int, int]]:
@@ -492,6 +504,29 @@ def chunk_events(ch: Chunk) -> Events:
             for s_o, v_o, l_o in passes[:k]:
                 if v_o != v_t and s_t - 50 <= s_o < s_t and (l_t, l_o) in pairs:
                     ylds[v_t].append((s_t, v_o))
+    # yields at internal waiting points: a left turn may enter the junction despite foes and
+    # waits at the end of the first part of its split internal lane (SUMO's internal
+    # junction) for vehicles on that junction's foe lanes; recorded at the step a foe is
+    # first seen there while the vehicle is on the first part, if it slowed there
+    for first, foes in net.wait_foes.items():
+        fi = net.lane_index.get(first)
+        fo = [net.lane_index[x] for x in foes if x in net.lane_index]
+        if fi is None or not fo:
+            continue
+        on_first = ch.lane == fi
+        waiting = np.flatnonzero(on_first.any(1))
+        if waiting.size == 0:
+            continue
+        on_foe = np.isin(ch.lane, fo)
+        for v_t in waiting.tolist():
+            for a, b in _runs(on_first[v_t] & ch.valid[v_t]):
+                sp = ch.speed[v_t, a: b + 1]
+                if not (sp.min() < 0.8 * sp[0] or sp.min() < 2.0):
+                    continue
+                seen = on_foe[:, a: b + 1] & ch.valid[:, a: b + 1]
+                for v_o in np.flatnonzero(seen.any(1)).tolist():
+                    if v_o != v_t:
+                        ylds[v_t].append((a + int(np.argmax(seen[v_o])), v_o))
     return Events(lcs, juns, stops, ylds)
 
 
