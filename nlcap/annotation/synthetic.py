@@ -1128,7 +1128,7 @@ def _lane_change_at_end(cfg, lab, D3, colg, V, w, graph: _LaneGraph):
     it and toward the second nearest over the last window, and that lane is the nearest's
     left / right neighbour (lane graph). Labels that last step (in place). ``D3 [n, K, Tl]``."""
     big = np.float32(1e9)
-    n, K, Tl = D3.shape
+    n, _, Tl = D3.shape
     ar = np.arange(n)
     lv = np.where(V.any(1), Tl - 1 - np.argmax(V[:, ::-1], 1), 0)
     wv = np.maximum(lv - w, 0)
@@ -1170,6 +1170,7 @@ class _LaneGraph:
         self._succ: dict[int, list[int]] = {}
         self._pred: dict[int, list[int]] = {}
         self._side: dict[int, tuple[int, int]] = {}
+        self._rel: dict[int, tuple[list[int], list[int]]] = {}
 
     def id_map(self, si: int) -> dict[str, int]:
         m = self.id_maps.get(si)
@@ -1191,6 +1192,32 @@ class _LaneGraph:
         if r is None:
             m = self.id_map(self.ls[g])
             r = self._pred[g] = [m[x] for x in self.lanes[g].predecessors if x in m]
+        return r
+
+    def relations(self, g: int) -> tuple[list[int], list[int]]:
+        """Lane ``g``'s relation keys ``g * (L + 1) + h`` with their bits (1: continuation,
+        symmetric, 2: left, 4: right neighbour), as :func:`_lane_relations` collects them."""
+        r = self._rel.get(g)
+        if r is None:
+            bigl = len(self.lanes) + 1
+            s1, p1 = self.succ(g), self.pred(g)
+            s2 = [x for h in s1 for x in self.succ(h)]
+            p2 = [x for h in p1 for x in self.pred(h)]
+            gb = g * bigl
+            keys: list[int] = []
+            bits: list[int] = []
+            for h in s1 + s2 + p1 + p2:
+                keys += (gb + h, h * bigl + g)
+                bits += (1, 1)
+            for b in [g] + s1 + p1:
+                lb, rb = self.sides(b)
+                if lb >= 0:
+                    keys.append(gb + lb)
+                    bits.append(2)
+                if rb >= 0:
+                    keys.append(gb + rb)
+                    bits.append(4)
+            r = self._rel[g] = (keys, bits)
         return r
 
     def sides(self, g: int) -> tuple[int, int]:
@@ -1223,30 +1250,15 @@ def _lane_relations(graph: _LaneGraph, used: np.ndarray) -> dict[str, Any]:
     """Relations among the ``used`` lanes, as sorted keys ``g * (L + 1) + h``: continuation
     (successor / predecessor chains of depth <= 2, symmetric), left / right neighbour (of a
     lane or of its direct continuation)."""
-    bigl = len(graph.lanes) + 1
-    cont: list[int] = []
-    left: list[int] = []
-    right: list[int] = []
-    succ, pred, sides = graph.succ, graph.pred, graph.sides
+    keys: list[int] = []
+    bits: list[int] = []
+    rel = graph.relations
     for g in used.tolist():
-        s1 = succ(g)
-        p1 = pred(g)
-        s2 = [x for h in s1 for x in succ(h)]
-        p2 = [x for h in p1 for x in pred(h)]
-        gb = g * bigl
-        for h in s1 + s2 + p1 + p2:
-            cont.append(gb + h)
-            cont.append(h * bigl + g)
-        for b in [g] + s1 + p1:
-            lb, rb = sides(b)
-            if lb >= 0:
-                left.append(gb + lb)
-            if rb >= 0:
-                right.append(gb + rb)
-    allk = np.concatenate([np.asarray(cont, np.int64), np.asarray(left, np.int64),
-                           np.asarray(right, np.int64)])
-    allb = np.concatenate([np.full(len(cont), 1, np.int8), np.full(len(left), 2, np.int8),
-                           np.full(len(right), 4, np.int8)])
+        k, b = rel(g)
+        keys += k
+        bits += b
+    allk = np.asarray(keys, np.int64)
+    allb = np.asarray(bits, np.int8)
     keys, inv = np.unique(allk, return_inverse=True)
     bits = np.zeros(len(keys), np.int8)
     np.bitwise_or.at(bits, inv, allb)
@@ -1273,7 +1285,6 @@ def _follow(ch: _Chunk, cfg: SyntheticConfig, pairs, heading: np.ndarray, lane):
     i, j = pairs
     T, t0, dt = ch.T, ch.t0, ch.dt
     sl = slice(t0, T)
-    Tf = T - t0
     pi, pj = ch.pos[i, sl], ch.pos[j, sl]
     vi, vj = ch.valid[i, sl], ch.valid[j, sl]
     hi = np.radians(heading[i, sl])
@@ -1422,7 +1433,9 @@ def _chain_polys(lane, starts: np.ndarray, forward: bool) -> tuple[np.ndarray, n
     Only chains that hold a junction lane count. Returns (the rows of ``starts`` that have
     such a chain, their polylines [m, L, 2] float64)."""
     pts, off, is_int, graph = lane["pts"], lane["pt_off"], lane["is_int"], lane["graph"]
-    first_pt, last_pt = pts[off[:-1]], pts[off[1:] - 1]
+    if "ends" not in lane:  # first and last point of every lane (both directions use them)
+        lane["ends"] = (pts[off[:-1]], pts[off[1:] - 1])
+    first_pt, last_pt = lane["ends"]
     uniq, inv = np.unique(starts, return_inverse=True)
     nu = len(uniq)
     chain = np.full((nu, 3), -1, np.int64)  # walk order from the start lane
@@ -1570,7 +1583,8 @@ _CULL_MARGIN = 0.05  # m added to box tests (far above float32 rounding at these
 def _seg_blocks(p: np.ndarray, v: np.ndarray, blk: int = _BLOCK):
     """Segments of paths ``p [Q, n, 2]`` (valid where both ends are) padded to whole blocks,
     with each block's bounding box. Returns (a [Q, nb*blk, 2], b, ok [Q, nb*blk],
-    box [Q, nb, 4] as x0, x1, y0, y1; +-inf for a block without a valid segment)."""
+    box [Q, nb, 4] as x0, x1, y0, y1; +-inf for a block without a valid segment, and
+    packed [Q, nb, blk, 5]: ax, ay, bx, by, ok (1 / 0) of each block, for one gather)."""
     Q, n = p.shape[:2]
     ns = max(n - 1, 0)
     nb = max(1, -(-ns // blk))
@@ -1587,7 +1601,8 @@ def _seg_blocks(p: np.ndarray, v: np.ndarray, blk: int = _BLOCK):
             np.minimum(x0, lo[..., k], out=x0)
             np.maximum(x1, hi[..., k], out=x1)
         box[..., 2 * c], box[..., 2 * c + 1] = x0, x1
-    return a, b, ok, box
+    packed = np.concatenate([a, b, ok[..., None].astype(p.dtype)], -1).reshape(Q, nb, blk, 5)
+    return a, b, ok, box, packed
 
 
 def _near_path(pa: np.ndarray, va: np.ndarray, blocks_b, r: float,
@@ -1599,7 +1614,7 @@ def _near_path(pa: np.ndarray, va: np.ndarray, blocks_b, r: float,
     the point (the test's outcome is the same as for all)."""
     Q, na = pa.shape[:2]
     out = np.zeros((Q, na), bool)
-    sa, sb, ok, box = blocks_b
+    sa, _, _, box, packed = blocks_b
     if Q == 0 or sa.shape[1] == 0:
         return out
     g = r + _CULL_MARGIN
@@ -1613,14 +1628,13 @@ def _near_path(pa: np.ndarray, va: np.ndarray, blocks_b, r: float,
     q, k, blk = np.nonzero(near)
     if not len(q):
         return out
-    cols = blk[:, None] * _BLOCK + np.arange(_BLOCK)[None, :]
-    A, B = sa[q[:, None], cols], sb[q[:, None], cols]
+    S = packed[q, blk]  # [M, blk, 5]
     pt = pa[q, k]
-    d, _ = _point_seg(pt[:, None, 0], pt[:, None, 1], A[..., 0], A[..., 1], B[..., 0],
-                      B[..., 1], False)
-    use = ok[q[:, None], cols]
+    d, _ = _point_seg(pt[:, None, 0], pt[:, None, 1], S[..., 0], S[..., 1], S[..., 2],
+                      S[..., 3], False)
+    use = S[..., 4] > 0
     if later:
-        use &= cols >= k[:, None]
+        use &= (blk[:, None] * _BLOCK + np.arange(_BLOCK)[None, :]) >= k[:, None]
     hit = (np.where(use, d, np.inf) <= r).any(1)
     out[q[hit], k[hit]] = True
     return out
@@ -1631,8 +1645,8 @@ def _crossings(blocks_a, blocks_b, na: int, nb: int):
     per segment of a ``[Q, na-1]`` and of b ``[Q, nb-1]``, whether it crosses one of the
     other's (``na, nb``: points per path; blocks from :func:`_seg_blocks`). Only pairs of
     segment blocks whose boxes overlap are tested."""
-    a0, a1, oka, boxa = blocks_a
-    c0, c1, okb, boxb = blocks_b
+    a0, _, _, boxa, pka = blocks_a
+    _, _, _, boxb, pkb = blocks_b
     Q = len(a0)
     ca = np.zeros((Q, max(na - 1, 0)), bool)
     cb = np.zeros((Q, max(nb - 1, 0)), bool)
@@ -1649,8 +1663,9 @@ def _crossings(blocks_a, blocks_b, na: int, nb: int):
     ar = np.arange(_BLOCK)
     ia = ba[:, None] * _BLOCK + ar[None, :]  # [M, blk]
     ib = bb[:, None] * _BLOCK + ar[None, :]
-    A0, A1 = a0[q[:, None], ia][:, :, None, :], a1[q[:, None], ia][:, :, None, :]
-    C0, C1 = c0[q[:, None], ib][:, None, :, :], c1[q[:, None], ib][:, None, :, :]
+    SA, SB = pka[q, ba], pkb[q, bb]  # [M, blk, 5]
+    A0, A1 = SA[:, :, None, 0:2], SA[:, :, None, 2:4]
+    C0, C1 = SB[:, None, :, 0:2], SB[:, None, :, 2:4]
 
     def orient(ax, ay, bx, by, cx, cy):
         return (bx - ax) * (cy - ay) - (by - ay) * (cx - ax)
@@ -1659,8 +1674,8 @@ def _crossings(blocks_a, blocks_b, na: int, nb: int):
     o2 = orient(A0[..., 0], A0[..., 1], A1[..., 0], A1[..., 1], C1[..., 0], C1[..., 1])
     o3 = orient(C0[..., 0], C0[..., 1], C1[..., 0], C1[..., 1], A0[..., 0], A0[..., 1])
     o4 = orient(C0[..., 0], C0[..., 1], C1[..., 0], C1[..., 1], A1[..., 0], A1[..., 1])
-    cross = ((o1 * o2 < 0) & (o3 * o4 < 0) & oka[q[:, None], ia][:, :, None]
-             & okb[q[:, None], ib][:, None, :])
+    cross = ((o1 * o2 < 0) & (o3 * o4 < 0) & (SA[:, :, None, 4] > 0)
+             & (SB[:, None, :, 4] > 0))
     xa, xb = cross.any(2), cross.any(1)  # [M, blk]
     na_, nb_ = ca.shape[1], cb.shape[1]
     qa, ka = np.nonzero(xa)
