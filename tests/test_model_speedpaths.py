@@ -273,3 +273,80 @@ def test_map_encoder_matches_the_plain_computation():
         res.append([out.detach(), lanes.grad.clone()] + [p.grad.clone() for p in enc.parameters()])
     for x, y in zip(*res):
         close(x, y, "map encoder output/gradient", atol=1e-5 * max(1.0, float(y.abs().max())))
+
+
+def test_discriminator_step_loop_matches_the_fused_lstm():
+    """Under autograd the discriminator steps its LSTM with the LSTMCell kernel; the plain
+    computation runs nn.LSTM over the past and then over each future from its last state."""
+    from nlcap.model.discriminator import TrajectoryDiscriminator
+
+    torch.manual_seed(3)
+    d = TrajectoryDiscriminator(hidden=8)
+    r, k, tp, tf = 5, 3, 4, 6
+    past = torch.randn(r, tp, 2) * 5
+    pv = torch.rand(r, tp) < 0.8
+    fut = (torch.randn(r, k, tf, 2) * 5).requires_grad_(True)
+    fv = torch.rand(r, tf) < 0.8
+
+    def plain():
+        _, (h, c) = d.lstm(d._features(past, pv, None, None))
+        last = past[:, -1] * pv[:, -1:].to(past.dtype)
+        x = d._features(fut, fv.unsqueeze(1).expand(r, k, tf), last.unsqueeze(1),
+                        pv[:, -1:].expand(r, k))
+        rep = lambda s: s.unsqueeze(2).expand(1, r, k, s.shape[-1]).reshape(1, r * k, -1)  # noqa: E731
+        out, _ = d.lstm(x.reshape(r * k, tf, -1), (rep(h).contiguous(), rep(c).contiguous()))
+        return d.head(out[:, -1]).reshape(r, k)
+
+    res = []
+    for f in (lambda: d(past, pv, fut, fv), plain):
+        d.zero_grad()
+        fut.grad = None
+        logits = f()
+        (logits * torch.arange(k)).sum().backward()
+        res.append([logits.detach(), fut.grad.clone()] + [p.grad.clone() for p in d.parameters()])
+    for x, y in zip(*res):
+        close(x, y, "discriminator logits/gradient", atol=1e-5 * max(1.0, float(y.abs().max())))
+    with torch.no_grad():  # the fused kernel without autograd
+        close(d(past, pv, fut, fv), res[0][0], "discriminator logits without autograd")
+
+
+@pytest.mark.parametrize("grad", [True, False])
+def test_sentence_sampling_matches_the_module_lstm(grad):
+    """SentenceGenerator.sample steps its LSTM through torch.lstm / torch.lstm_cell; the plain
+    computation calls the nn.LSTM module one step at a time."""
+    from nlcap.model.sentence import SentenceGenerator, gumbel_sample
+
+    torch.manual_seed(4)
+    sg = SentenceGenerator(6, 8, 3, VOCAB.size, M, bos_id=VOCAB.bos_id, pad_id=VOCAB.pad_id,
+                           forbid=(VOCAB.unk_id,))
+    h0, z = torch.randn(11, 6), torch.randn(11, 3)
+
+    def plain():
+        x = torch.cat([sg.embed_in(h0), z], dim=-1)
+        state = (x.new_zeros(1, 11, 8), x.new_zeros(1, 11, 8))
+        prev = x.new_zeros(11, 8)
+        gen_ = gen(7)
+        out = []
+        for t in range(M):
+            o, state = sg.lstm(torch.cat([x, prev], dim=-1).unsqueeze(1), state)
+            lg = sg._constrain(sg.out(sg.drop(o[:, 0])), t)
+            ids, hot = gumbel_sample(lg, 0.7, generator=gen_)
+            prev = sg.token_in(ids) if hot is None else hot @ sg.token_in.weight
+            out.append((lg, ids, hot))
+        return [torch.stack([o[i] for o in out], 1) if out[0][i] is not None else None
+                for i in range(3)]
+
+    res = []
+    for f in (lambda: list(sg.sample(h0, z, 0.7, generator=gen(7))), plain):
+        sg.zero_grad()
+        with torch.set_grad_enabled(grad):
+            lg, ids, hot = f()
+        if grad:
+            (lg.sum() + (hot * torch.arange(VOCAB.size)).sum()).backward()
+        res.append((lg.detach(), ids, [p.grad.clone() for p in sg.parameters()
+                                       if p.grad is not None]))
+    assert torch.equal(res[0][1], res[1][1])
+    close(res[0][0], res[1][0], "logits")
+    assert len(res[0][2]) == len(res[1][2]) == (len(list(sg.parameters())) if grad else 0)
+    for x, y in zip(res[0][2], res[1][2]):
+        close(x, y, "generator gradient", atol=1e-5 * max(1.0, float(y.abs().max())))

@@ -271,7 +271,9 @@ class LanguageContext(nn.Module):
             d = st["dyn"]
             if d is not None:
                 hk = hp.index_select(0, d["tok_rows"]).reshape(-1, a, e)
-                mix = torch.bmm(d["tok_w"], hk).squeeze(1)  # [K, E]
+                # [K, E]; under autograd multiply-and-sum has the faster backward
+                mix = (d["tok_w"].transpose(1, 2) * hk).sum(1) if torch.is_grad_enabled() \
+                    else torch.bmm(d["tok_w"], hk).squeeze(1)
                 x = d["emb"].index_copy(0, d["tok"], mix).reshape(d["shape"])
                 out = self.run(x, st["packed"], (d["h"], d["c"]))[0]
                 enc = d["enc"].index_copy(0, d["dest"], out.reshape(-1, c))[:-1]
@@ -289,7 +291,10 @@ class LanguageContext(nn.Module):
             length = st["length"].reshape(r)
             alpha = nn.functional.one_hot((length - 1).clamp(min=0), mm).to(enc.dtype)
             alpha = alpha * (length > 0).unsqueeze(-1).to(enc.dtype)
-        ctx = torch.bmm(alpha.unsqueeze(1), enc).squeeze(1)
+        if torch.is_grad_enabled():
+            ctx = (alpha.unsqueeze(-1) * enc).sum(1)
+        else:
+            ctx = torch.bmm(alpha.unsqueeze(1), enc).squeeze(1)
         return ctx.reshape(g, a, c), alpha.reshape(g, a, mm)
 
     @staticmethod

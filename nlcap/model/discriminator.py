@@ -39,14 +39,36 @@ class TrajectoryDiscriminator(nn.Module):
             disp[..., 0, :] = (pts[..., 0, :] - prev) * ok
         return torch.cat([pts / self.scale, disp, vm], dim=-1)
 
+    def _final_state(self, x: torch.Tensor, state: tuple[torch.Tensor, torch.Tensor] | None
+                     ) -> tuple[torch.Tensor, torch.Tensor]:
+        """The LSTM's last ``(h, c)`` (each ``[R, H]``) over ``x [R, T, 5]`` from ``state``.
+
+        Under autograd one step at a time with the LSTMCell kernel, whose backward is about
+        1.5 times faster on CPU than the fused kernel's at these sizes; else the fused
+        kernel."""
+        lstm = self.lstm
+        w = [lstm.weight_ih_l0, lstm.weight_hh_l0, lstm.bias_ih_l0, lstm.bias_hh_l0]
+        tracked = x.requires_grad or any(p.requires_grad for p in w) or (
+            state is not None and any(s.requires_grad for s in state))
+        if not (torch.is_grad_enabled() and tracked):
+            _, (h, c) = lstm(x, None if state is None else tuple(s.unsqueeze(0) for s in state))
+            return h[0], c[0]
+        if state is None:
+            z = x.new_zeros(x.shape[0], lstm.hidden_size)
+            state = (z, z)
+        h, c = state
+        for t in range(x.shape[1]):
+            h, c = torch.lstm_cell(x[:, t], (h, c), *w)
+        return h, c
+
     def forward(self, past: torch.Tensor, past_valid: torch.Tensor, futures: torch.Tensor,
                 future_valid: torch.Tensor) -> torch.Tensor:
         r, k, tf, _ = futures.shape
         past_valid, future_valid = past_valid.bool(), future_valid.bool()
-        _, (h, c) = self.lstm(self._features(past, past_valid, None, None))
+        h, c = self._final_state(self._features(past, past_valid, None, None), None)
         last = past[:, -1] * past_valid[:, -1:].to(past.dtype)
         fv = future_valid.unsqueeze(1).expand(r, k, tf)
         x = self._features(futures, fv, last.unsqueeze(1), past_valid[:, -1:].expand(r, k))
-        rep = lambda s: s.unsqueeze(2).expand(1, r, k, s.shape[-1]).reshape(1, r * k, -1)  # noqa: E731
-        out, _ = self.lstm(x.reshape(r * k, tf, -1), (rep(h).contiguous(), rep(c).contiguous()))
-        return self.head(out[:, -1]).reshape(r, k)
+        rep = lambda s: s.unsqueeze(1).expand(r, k, s.shape[-1]).reshape(r * k, -1)  # noqa: E731
+        h, _ = self._final_state(x.reshape(r * k, tf, -1), (rep(h), rep(c)))
+        return self.head(h).reshape(r, k)

@@ -39,8 +39,7 @@ def gumbel_noise(shape: torch.Size | tuple[int, ...], generator: torch.Generator
     PyTorch's own ``gumbel_softmax`` draws ``-log(Exponential)``, which can be inf.
     """
     u = torch.rand(shape, generator=generator, dtype=torch.float32, device=device)
-    u = u.clamp(U_LOW, U_HIGH)
-    return -torch.log(-torch.log(u))
+    return u.clamp_(U_LOW, U_HIGH).log_().neg_().log_().neg_()  # -log(-log(u))
 
 
 def gumbel_sample(logits: torch.Tensor, tau: float = 1.0, *, hard_grad: bool = True,
@@ -146,12 +145,23 @@ class SentenceGenerator(nn.Module):
         x = torch.cat([self.embed_in(h0), z], dim=-1)
         r = x.shape[0]
         hid = self.out.in_features
-        state = (x.new_zeros(1, r, hid), x.new_zeros(1, r, hid))
+        h = c = x.new_zeros(r, hid)
         prev = x.new_zeros(r, hid)
+        lstm = self.lstm
+        w = [lstm.weight_ih_l0, lstm.weight_hh_l0, lstm.bias_ih_l0, lstm.bias_hh_l0]
+        grad = torch.is_grad_enabled()
+        keep = (self.layout_mask == 0).to(x.dtype)  # _constrain, once for all slots
         all_logits, all_ids, all_hot = [], [], []
         for t in range(self.max_tokens):
-            o, state = self.lstm(torch.cat([x, prev], dim=-1).unsqueeze(1), state)
-            lg = self._constrain(self.out(self.drop(o[:, 0])), t)
+            # one step of self.lstm (under autograd the LSTMCell kernel: faster backward)
+            xt = torch.cat([x, prev], dim=-1)
+            if grad:
+                h, c = torch.lstm_cell(xt, (h, c), *w)
+            else:
+                _, h, c = torch.lstm(xt.unsqueeze(0), (h.unsqueeze(0), c.unsqueeze(0)), w,
+                                     True, 1, 0.0, False, False, False)
+                h, c = h[0], c[0]
+            lg = self.out(self.drop(h)) * keep[t] + self.layout_mask[t]
             ids, hot = gumbel_sample(lg, tau, hard_grad=hard_grad, generator=generator,
                                      greedy=greedy)
             prev = self.token_in(ids) if hot is None else hot @ self.token_in.weight
