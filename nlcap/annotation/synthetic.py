@@ -990,19 +990,24 @@ def _lanes(ch: _Chunk, cfg: SyntheticConfig, elig: np.ndarray, heading: np.ndarr
     full = np.zeros((len(ch.scene_of), T - t0), np.int8)
     full[ag] = lab[:, t0 - lo:]
     # successors (depth <= 2) of the lanes of the agent's last valid step, padded [na, S]
+    # (Follow asks only whether a lane is among them: the order in a row is immaterial)
     fa, fc = np.nonzero(final)
-    so = _successors(graph, np.unique(colg[fa, fc]), cfg.follow_successor_depth)
-    lists = [so.get(g, []) for g in colg[fa, fc].tolist()]
-    ns = np.fromiter((len(x) for x in lists), np.int64, len(lists))
-    per_agent = np.bincount(fa, weights=ns, minlength=na).astype(np.int64)
-    S = max(1, int(per_agent.max()) if len(per_agent) else 1)
+    fl = colg[fa, fc]
+    ul, inv = np.unique(fl, return_inverse=True)
+    so_i, so_l = _successors(graph, ul, cfg.follow_successor_depth)
+    # per used lane its successors, then per (agent, final lane) pair
+    order = np.argsort(so_i, kind="stable")
+    so_i, so_l = so_i[order], so_l[order]
+    ucnt = np.bincount(so_i, minlength=len(ul))
+    ustart = np.cumsum(ucnt) - ucnt
+    ns = ucnt[inv]
+    ag_of = np.repeat(fa, ns)
+    flat = so_l[np.repeat(ustart[inv], ns) + np.arange(int(ns.sum()))
+                - np.repeat(np.cumsum(ns) - ns, ns)]
+    cnt = np.bincount(ag_of, minlength=na)
+    S = max(1, int(cnt.max()) if len(cnt) else 1)
     succ_pad = np.full((na, S), -1, np.int64)
-    if ns.sum():
-        flat = np.fromiter((h for x in lists for h in x), np.int64, int(ns.sum()))
-        ag_of = np.repeat(fa, ns)
-        order = np.argsort(ag_of, kind="stable")
-        ag_of, flat = ag_of[order], flat[order]
-        cnt = np.bincount(ag_of, minlength=na)
+    if len(flat):
         colp = np.arange(len(flat)) - np.repeat(np.cumsum(cnt) - cnt, cnt)
         succ_pad[ag_of, colp] = flat
     row = np.full(len(ch.scene_of), -1, np.int64)
@@ -1157,20 +1162,23 @@ def _lane_change_at_end(cfg, lab, D3, colg, V, w, graph: _LaneGraph):
 
 
 class _LaneGraph:
-    """The chunk's lane graph, resolved lazily per lane (only lanes the filters touch):
-    successors / predecessors / left / right neighbours as chunk lane indices, through the
-    lane's own scene (ids the scene does not hold are left out). Each lane's links are looked
-    up once, however many filters ask."""
+    """The chunk's lane graph, resolved on demand (only lanes the filters touch, a batch at a
+    time): successors / predecessors as padded rows of chunk lane indices (in the lane's
+    order, -1 after the last), left / right neighbours as chunk lane indices (-1: none),
+    all through the lane's own scene (ids the scene does not hold are left out; a duplicated
+    id resolves to the scene's last lane of that id)."""
+
+    KINDS = ("successors", "predecessors")
 
     def __init__(self, scenes, lanes, lane_scene: np.ndarray, n_lanes: np.ndarray):
         self.scenes, self.lanes = scenes, lanes
-        self.ls = lane_scene.tolist()
+        self.lane_scene = lane_scene
         self.off = np.concatenate([[0], np.cumsum(n_lanes)]).tolist()
         self.id_maps: dict[int, dict[str, int]] = {}
-        self._succ: dict[int, list[int]] = {}
-        self._pred: dict[int, list[int]] = {}
-        self._side: dict[int, tuple[int, int]] = {}
-        self._rel: dict[int, tuple[list[int], list[int]]] = {}
+        L = len(lanes)
+        self._links = {k: np.full((L, 1), -1, np.int64) for k in self.KINDS}
+        self._have = {k: np.zeros(L, bool) for k in self.KINDS + ("sides",)}
+        self._sides = np.full((L, 2), -1, np.int64)
 
     def id_map(self, si: int) -> dict[str, int]:
         m = self.id_maps.get(si)
@@ -1180,85 +1188,94 @@ class _LaneGraph:
             self.id_maps[si] = m
         return m
 
-    def succ(self, g: int) -> list[int]:
-        r = self._succ.get(g)
-        if r is None:
-            m = self.id_map(self.ls[g])
-            r = self._succ[g] = [m[x] for x in self.lanes[g].successors if x in m]
-        return r
+    def _resolve(self, owners: np.ndarray, ids: list) -> np.ndarray:
+        """Chunk lane index of each id in its owner lane's scene (-1: not there / None)."""
+        ls = self.lane_scene[owners].tolist()
+        idm = self.id_map
+        return np.fromiter((-1 if x is None else idm(si).get(x, -1) for si, x in zip(ls, ids)),
+                           np.int64, len(ids))
 
-    def pred(self, g: int) -> list[int]:
-        r = self._pred.get(g)
-        if r is None:
-            m = self.id_map(self.ls[g])
-            r = self._pred[g] = [m[x] for x in self.lanes[g].predecessors if x in m]
-        return r
+    def links(self, kind: str, gs: np.ndarray) -> np.ndarray:
+        """``[len(gs), D]`` successors / predecessors of lanes ``gs`` (padded with -1)."""
+        gs = np.asarray(gs, np.int64)
+        have = self._have[kind]
+        miss = np.unique(gs[~have[gs]])
+        if len(miss):
+            lanes = self.lanes
+            tup = [getattr(lanes[g], kind) for g in miss.tolist()]
+            cnt = np.fromiter(map(len, tup), np.int64, len(tup))
+            owners = np.repeat(miss, cnt)
+            tgt = self._resolve(owners, [x for t in tup for x in t])
+            found = tgt >= 0
+            fo = owners[found]
+            rank = np.arange(len(fo)) - np.searchsorted(fo, fo)  # order within the lane
+            mat = self._links[kind]
+            need = int(rank.max()) + 1 if len(rank) else 1
+            if need > mat.shape[1]:
+                mat = np.concatenate([mat, np.full((len(mat), need - mat.shape[1]), -1,
+                                                   np.int64)], 1)
+                self._links[kind] = mat
+            mat[fo, rank] = tgt[found]
+            have[miss] = True
+        return self._links[kind][gs]
 
-    def relations(self, g: int) -> tuple[list[int], list[int]]:
-        """Lane ``g``'s relation keys ``g * (L + 1) + h`` with their bits (1: continuation,
-        symmetric, 2: left, 4: right neighbour), as :func:`_lane_relations` collects them."""
-        r = self._rel.get(g)
-        if r is None:
-            bigl = len(self.lanes) + 1
-            s1, p1 = self.succ(g), self.pred(g)
-            s2 = [x for h in s1 for x in self.succ(h)]
-            p2 = [x for h in p1 for x in self.pred(h)]
-            gb = g * bigl
-            keys: list[int] = []
-            bits: list[int] = []
-            for h in s1 + s2 + p1 + p2:
-                keys += (gb + h, h * bigl + g)
-                bits += (1, 1)
-            for b in [g] + s1 + p1:
-                lb, rb = self.sides(b)
-                if lb >= 0:
-                    keys.append(gb + lb)
-                    bits.append(2)
-                if rb >= 0:
-                    keys.append(gb + rb)
-                    bits.append(4)
-            r = self._rel[g] = (keys, bits)
-        return r
-
-    def sides(self, g: int) -> tuple[int, int]:
-        """(left, right) neighbour of lane ``g``, -1 for none."""
-        r = self._side.get(g)
-        if r is None:
-            m = self.id_map(self.ls[g])
-            ln = self.lanes[g]
-            lft, rgt = ln.left_neighbor, ln.right_neighbor
-            r = self._side[g] = (m[lft] if lft is not None and lft in m else -1,
-                                 m[rgt] if rgt is not None and rgt in m else -1)
-        return r
+    def sides(self, gs: np.ndarray) -> np.ndarray:
+        """``[len(gs), 2]`` (left, right) neighbours of lanes ``gs``, -1 for none."""
+        gs = np.asarray(gs, np.int64)
+        have = self._have["sides"]
+        miss = np.unique(gs[~have[gs]])
+        if len(miss):
+            lanes = self.lanes
+            ml = miss.tolist()
+            ids = [lanes[g].left_neighbor for g in ml] + [lanes[g].right_neighbor for g in ml]
+            r = self._resolve(np.concatenate([miss, miss]), ids)
+            self._sides[miss, 0], self._sides[miss, 1] = r[: len(ml)], r[len(ml):]
+            have[miss] = True
+        return self._sides[gs]
 
 
-def _successors(graph: _LaneGraph, used: np.ndarray, depth: int = 2) -> dict[int, list[int]]:
-    """Per lane in ``used``: its successors of depth <= ``depth`` (chunk lane indices)."""
-    succ = graph.succ
-    out: dict[int, list[int]] = {}
-    for g in used.tolist():
-        front = [g]
-        acc: list[int] = []
-        for _ in range(depth):
-            front = [x for h in front for x in succ(h)]
-            acc += front
-        out[g] = acc
-    return out
+def _expand(graph: _LaneGraph, kind: str, owner: np.ndarray, gs: np.ndarray):
+    """The links of lanes ``gs`` flattened in order: (owner of each, lane)."""
+    if not len(gs):
+        return owner[:0], gs[:0]
+    m = graph.links(kind, gs)
+    r, c = np.nonzero(m >= 0)
+    return owner[r], m[r, c]
+
+
+def _successors(graph: _LaneGraph, used: np.ndarray, depth: int = 2):
+    """The successors of depth <= ``depth`` of the lanes ``used``: (index into ``used``,
+    chunk lane index) pairs (any order; a lane may repeat)."""
+    used = np.asarray(used, np.int64)
+    own, front = np.arange(len(used)), used
+    outs_o, outs_l = [], []
+    for _ in range(depth):
+        own, front = _expand(graph, "successors", own, front)
+        outs_o.append(own)
+        outs_l.append(front)
+    return np.concatenate(outs_o), np.concatenate(outs_l)
 
 
 def _lane_relations(graph: _LaneGraph, used: np.ndarray) -> dict[str, Any]:
     """Relations among the ``used`` lanes, as sorted keys ``g * (L + 1) + h``: continuation
     (successor / predecessor chains of depth <= 2, symmetric), left / right neighbour (of a
     lane or of its direct continuation)."""
-    keys: list[int] = []
-    bits: list[int] = []
-    rel = graph.relations
-    for g in used.tolist():
-        k, b = rel(g)
-        keys += k
-        bits += b
-    allk = np.asarray(keys, np.int64)
-    allb = np.asarray(bits, np.int8)
+    used = np.asarray(used, np.int64)
+    bigl = np.int64(len(graph.lanes) + 1)
+    s1o, s1 = _expand(graph, "successors", used, used)
+    s2o, s2 = _expand(graph, "successors", s1o, s1)
+    p1o, p1 = _expand(graph, "predecessors", used, used)
+    p2o, p2 = _expand(graph, "predecessors", p1o, p1)
+    go = np.concatenate([s1o, s2o, p1o, p2o])
+    h = np.concatenate([s1, s2, p1, p2])
+    bo = np.concatenate([used, s1o, p1o])  # the lane, its direct successors, predecessors
+    b = np.concatenate([used, s1, p1])
+    sd = graph.sides(b) if len(b) else np.zeros((0, 2), np.int64)
+    lm, rm = sd[:, 0] >= 0, sd[:, 1] >= 0
+    allk = np.concatenate([go * bigl + h, h * bigl + go, bo[lm] * bigl + sd[lm, 0],
+                           bo[rm] * bigl + sd[rm, 1]])
+    allb = np.concatenate([np.full(2 * len(h), 1, np.int8), np.full(int(lm.sum()), 2, np.int8),
+                           np.full(int(rm.sum()), 4, np.int8)])
     keys, inv = np.unique(allk, return_inverse=True)
     bits = np.zeros(len(keys), np.int8)
     np.bitwise_or.at(bits, inv, allb)
@@ -1440,16 +1457,13 @@ def _chain_polys(lane, starts: np.ndarray, forward: bool) -> tuple[np.ndarray, n
     nu = len(uniq)
     chain = np.full((nu, 3), -1, np.int64)  # walk order from the start lane
     chain[:, 0] = uniq
-    links = graph.succ if forward else graph.pred
+    kind = "successors" if forward else "predecessors"
     active = np.arange(nu)
     for level in (1, 2):
         if not len(active):
             break
         cur = chain[active, level - 1]
-        cand = [links(g) for g in cur.tolist()]
-        nc = np.fromiter(map(len, cand), np.int64, len(cand))
-        h = np.fromiter((x for c in cand for x in c), np.int64, int(nc.sum()))
-        owner = np.repeat(np.arange(len(cur)), nc)
+        owner, h = _expand(graph, kind, np.arange(len(cur)), cur)
         # the lane that continues this one (touching it); none or a fork: the chain stops
         if forward:
             touch = np.abs(first_pt[h] - last_pt[cur[owner]]).sum(-1) < 1.0
