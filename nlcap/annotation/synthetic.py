@@ -1180,20 +1180,18 @@ class _LaneGraph:
         self._have = {k: np.zeros(L, bool) for k in self.KINDS + ("sides",)}
         self._sides = np.full((L, 2), -1, np.int64)
 
-    def id_map(self, si: int) -> dict[str, int]:
-        m = self.id_maps.get(si)
-        if m is None:
-            base = self.off[si]
-            m = {ln.id: base + k for k, ln in enumerate(self.scenes[si].lanes)}
-            self.id_maps[si] = m
-        return m
-
     def _resolve(self, owners: np.ndarray, ids: list) -> np.ndarray:
         """Chunk lane index of each id in its owner lane's scene (-1: not there / None)."""
-        ls = self.lane_scene[owners].tolist()
-        idm = self.id_map
-        return np.fromiter((-1 if x is None else idm(si).get(x, -1) for si, x in zip(ls, ids)),
-                           np.int64, len(ids))
+        sc = self.lane_scene[owners]
+        maps = self.id_maps
+        new = [si for si in np.unique(sc).tolist() if si not in maps]
+        if new:
+            lanes, off = self.lanes, self.off
+            for si in new:  # per scene: lane id -> chunk index (a repeated id: the last)
+                maps[si] = dict(zip([ln.id for ln in lanes[off[si]: off[si + 1]]],
+                                    range(off[si], off[si + 1])))
+        return np.fromiter((-1 if x is None else maps[si].get(x, -1)
+                            for si, x in zip(sc.tolist(), ids)), np.int64, len(ids))
 
     def links(self, kind: str, gs: np.ndarray) -> np.ndarray:
         """``[len(gs), D]`` successors / predecessors of lanes ``gs`` (padded with -1)."""
