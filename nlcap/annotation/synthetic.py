@@ -86,7 +86,9 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
+import itertools
 import math
+import operator
 from dataclasses import dataclass
 from typing import Any, Iterable, Sequence
 
@@ -525,10 +527,17 @@ def _wrap_deg(a):
     return (a + 180.0) % 360.0 - 180.0
 
 
-def _scene_links(scenes) -> np.ndarray:
-    """Per scene: does any lane carry a left / right neighbour link?"""
-    return np.array([any(ln.left_neighbor is not None or ln.right_neighbor is not None
-                         for ln in s.lanes) for s in scenes], bool)
+def _scene_links(lanes: list, n_lanes: np.ndarray) -> np.ndarray:
+    """Per scene (``n_lanes`` of the flat ``lanes`` each): does any lane carry a left /
+    right neighbour link?"""
+    L = len(lanes)
+    has = np.zeros(L + 1, np.int64)
+    for side in ("left_neighbor", "right_neighbor"):
+        ids = np.fromiter(map(operator.attrgetter(side), lanes), object, L)
+        has[1:] += np.not_equal(ids, None)  # elementwise "is not None" (ids are str or None)
+    cum = np.cumsum(has)
+    ends = np.cumsum(n_lanes)
+    return (cum[ends] - cum[ends - n_lanes]) > 0
 
 
 def _point_seg(px, py, ax, ay, bx, by, want_side=True):
@@ -861,11 +870,13 @@ def _lanes(ch: _Chunk, cfg: SyntheticConfig, elig: np.ndarray, heading: np.ndarr
     w = window_steps(cfg.lane_window, dt)
     lo = 0  # the whole window: a step skipped at t = 0 carries the label from the past on
     Tl = T - lo
-    lanes = [ln for s in scenes for ln in s.lanes]
+    # attribute reads over every lane of the chunk, in C (map / attrgetter)
+    lanes = list(itertools.chain.from_iterable(map(operator.attrgetter("lanes"), scenes)))
+    L = len(lanes)
     lane_scene = np.repeat(np.arange(len(scenes)), nl)
-    cls = [ln.centerline for ln in lanes]
-    is_int = np.array([ln.is_intersection for ln in lanes], bool)
-    npts = np.array([len(c) for c in cls], np.int64)
+    cls = list(map(operator.attrgetter("centerline"), lanes))
+    is_int = np.fromiter(map(operator.attrgetter("is_intersection"), lanes), bool, L)
+    npts = np.fromiter(map(len, cls), np.int64, L)
     pts = np.concatenate(cls).astype(np.float64)
     pt_lane = np.repeat(np.arange(len(lanes)), npts)
     pts = (pts - ch.origin[lane_scene[pt_lane]]).astype(np.float32)
@@ -902,7 +913,7 @@ def _lanes(ch: _Chunk, cfg: SyntheticConfig, elig: np.ndarray, heading: np.ndarr
     # each agent's candidate segments (sorted by agent, then segment): _start_lanes' searches
     # near one of the agent's points are a subset of these
     pair_off = np.concatenate([[0], np.cumsum(np.bincount(li, minlength=len(ag)))])
-    links = _scene_links(scenes)
+    links = _scene_links(lanes, nl)
     Px = np.where(V, P[..., 0], 0)
     Py = np.where(V, P[..., 1], 0)
     sar, sbr = sa[ri], sb[ri]
