@@ -311,9 +311,25 @@ def describe(scenes: Sequence[Scene] | Iterable[Scene], config: SyntheticConfig 
 _FORK_STATE: tuple | None = None  # what forked workers read (set only around a pool)
 
 
+_FORK_SUBCHUNK = 128  # scenes per chunk inside a forked worker
+
+
 def _fork_job(part: list[int]):
+    """One part, in a forked worker: in sub-chunks, so that the temporaries of the first
+    are reused by the next (a fresh process pays a page fault for every page it touches
+    first); the labels do not depend on the chunking."""
     scenes, cfg, seed, want = _FORK_STATE  # type: ignore[misc]
-    return _annotate_chunk([scenes[i] for i in part], cfg, seed, want)
+    d: list = []
+    r: list = []
+    sg: list | None = [] if want else None
+    for k in range(0, len(part), _FORK_SUBCHUNK):
+        d_, r_, sg_ = _annotate_chunk([scenes[i] for i in part[k: k + _FORK_SUBCHUNK]], cfg,
+                                      seed, want)
+        d += d_
+        r += r_
+        if sg is not None:
+            sg += sg_
+    return d, r, sg
 
 
 def annotate(scenes: Sequence[Scene] | Iterable[Scene], config: SyntheticConfig | None = None,
@@ -350,7 +366,8 @@ def annotate(scenes: Sequence[Scene] | Iterable[Scene], config: SyntheticConfig 
             with mp.get_context("fork").Pool(w - 1) as pool:
                 pending = pool.map_async(_fork_job, [parts[k] for k in theirs], chunksize=1)
                 for k in mine:
-                    results[k] = _fork_job(parts[k])
+                    results[k] = _annotate_chunk([scenes[i] for i in parts[k]], cfg, seed,
+                                                 return_segments)
                 for k, r in zip(theirs, pending.get()):
                     results[k] = r
         finally:
