@@ -350,3 +350,27 @@ def test_sentence_sampling_matches_the_module_lstm(grad):
     assert len(res[0][2]) == len(res[1][2]) == (len(list(sg.parameters())) if grad else 0)
     for x, y in zip(res[0][2], res[1][2]):
         close(x, y, "generator gradient", atol=1e-5 * max(1.0, float(y.abs().max())))
+
+
+@pytest.mark.parametrize("trim", [0, 3])
+def test_uncompact_restores_the_token_order(trim):
+    """Both branches (gather with the inverse permutation when no token position was cut,
+    scatter when some were) put every compacted weight back at its token's position."""
+    torch.manual_seed(5)
+    g, a, t, m = 4, 3, 5, 7
+    order = torch.argsort(torch.rand(g, a, m), dim=-1)[..., :m - trim]
+    x = torch.rand(g, a, t, m - trim)
+    st = {"order": order, "m": m}
+    out = LanguageContext.uncompact(st, x, dim=3)
+    want = torch.zeros(g, a, t, m)
+    for i in range(g):
+        for j in range(a):
+            for k in range(m - trim):
+                want[i, j, :, order[i, j, k]] = x[i, j, :, k]
+    assert torch.equal(out, want)
+    w = torch.rand(g, a, m - trim, a)  # the agent-attention layout, token axis 2
+    out = LanguageContext.uncompact(st, w, dim=2)
+    assert torch.equal(out.gather(2, order.unsqueeze(-1).expand_as(w)), w)
+    if trim:
+        kept = torch.zeros(g, a, m, dtype=torch.bool).scatter_(2, order, True)
+        assert (out[~kept] == 0).all()

@@ -304,9 +304,13 @@ class LanguageContext(nn.Module):
         order = st["order"]  # [G, A, M'] (M' <= M: trimmed)
         shape = list(order.shape[:2]) + [1] * (x.dim() - 2)
         shape[dim] = order.shape[-1]
-        idx = order.reshape(shape).expand_as(x)
         full = list(x.shape)
         full[dim] = st["m"]
+        if order.shape[-1] == st["m"]:  # nothing trimmed: gather with the inverse permutation
+            if "inverse" not in st:
+                st["inverse"] = torch.argsort(order, dim=-1)
+            return x.gather(dim, st["inverse"].reshape(shape).expand(full))
+        idx = order.reshape(shape).expand_as(x)
         return x.new_zeros(full).scatter_(dim, idx, x)
 
 

@@ -72,9 +72,11 @@ def to_local(points: torch.Tensor, origin: torch.Tensor, yaw: torch.Tensor) -> t
 
 
 def to_parent(points: torch.Tensor, origin: torch.Tensor, yaw: torch.Tensor) -> torch.Tensor:
-    """Inverse of :func:`to_local`."""
-    r = rot(yaw)
-    return points @ r.transpose(-1, -2) + origin.unsqueeze(-2)
+    """Inverse of :func:`to_local`: ``R p + o``, written out (for many frames of few points
+    a batch of 2 x 2 matrix products is slower on CPU)."""
+    c, s = torch.cos(yaw).unsqueeze(-1), torch.sin(yaw).unsqueeze(-1)
+    px, py = points[..., 0], points[..., 1]
+    return torch.stack([px * c - py * s, px * s + py * c], dim=-1) + origin.unsqueeze(-2)
 
 
 def agent_frames(past: torch.Tensor, past_valid: torch.Tensor, agent_mask: torch.Tensor,
@@ -248,9 +250,17 @@ class AgentEncoder(nn.Module):
         pen = torch.cat([-self.null_logit.expand(b, a, 1), dist], dim=-1)
         w = masked_softmax(logits - F.softplus(self.dist_weight) * pen, lane_feat_mask)
         ctx = (w.unsqueeze(-2) @ lane_feat).squeeze(-2)  # [B, A, D]
-        x = torch.cat([feat, ctx.unsqueeze(2).expand(b, a, tp, ctx.shape[-1]) * vm], dim=-1)
-        out, _ = self.lstm(x.reshape(b * a, tp, -1))
-        return self.out(out[:, -1]).reshape(b, a, -1)
+        # the LSTM's input built sequence-first [Tp, B * A, 5 + D] (no transposed copies)
+        vt = vm.permute(2, 0, 1, 3)
+        x = torch.cat([feat.permute(2, 0, 1, 3),
+                       ctx.unsqueeze(0).expand(tp, b, a, ctx.shape[-1]) * vt], dim=-1)
+        lstm = self.lstm
+        z = x.new_zeros(1, b * a, lstm.hidden_size)
+        _, h, _ = torch.lstm(x.reshape(tp, b * a, -1), (z, z),
+                             [lstm.weight_ih_l0, lstm.weight_hh_l0, lstm.bias_ih_l0,
+                              lstm.bias_hh_l0], True, 1, 0.0, torch.is_grad_enabled(), False,
+                             False)
+        return self.out(h[0]).reshape(b, a, -1)
 
 
 class InteractionGNN(nn.Module):

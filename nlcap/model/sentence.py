@@ -58,7 +58,7 @@ def gumbel_sample(logits: torch.Tensor, tau: float = 1.0, *, hard_grad: bool = T
     z = logits.float().clamp(-LOGIT_CLAMP, LOGIT_CLAMP)
     if not greedy:
         z = z + gumbel_noise(z.shape, generator, z.device)
-    ids = z.argmax(dim=-1)
+    ids = z.max(dim=-1).indices  # = argmax (the first maximum), faster on CPU
     if not (hard_grad and torch.is_grad_enabled() and logits.requires_grad):
         return ids, None
     soft = torch.softmax(z / tau, dim=-1)
