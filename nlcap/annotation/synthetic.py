@@ -1330,20 +1330,23 @@ def _follow(ch: _Chunk, cfg: SyntheticConfig, pairs, heading: np.ndarray, lane):
     sl = slice(t0, T)
     pi, pj = ch.pos[i, sl], ch.pos[j, sl]
     vi, vj = ch.valid[i, sl], ch.valid[j, sl]
-    hi = np.radians(heading[i, sl])
-    hj = np.radians(heading[j, sl])
+    hrad = np.radians(heading[:, sl])  # per agent once, gathered per pair
+    cos_a, sin_a = np.cos(hrad), np.sin(hrad)
     dx = pj[..., 0] - pi[..., 0]
     dy = pj[..., 1] - pi[..., 1]
-    c, s = np.cos(hi), np.sin(hi)
+    c, s = cos_a[i], sin_a[i]
     x = dx * c + dy * s
     y = -dx * s + dy * c
     dist = np.sqrt(dx * dx + dy * dy)
-    hdiff = np.abs(_wrap_deg(np.degrees(hj - hi)))
     ahead = vi & vj & (x > 0) & (dist <= cfg.follow_max_gap) & (dist >= cfg.follow_min_gap)
     # without a map: within the corridor along the target's heading and clearly ahead
-    # (not side by side, as pedestrians walking together are)
-    corridor = (np.abs(y) <= cfg.follow_lateral) & (x > 2 * np.abs(y)) & \
-        (hdiff <= cfg.follow_max_heading_diff)
+    # (not side by side, as pedestrians walking together are); the heading difference is
+    # needed only where the first two hold
+    ay = np.abs(y)
+    corridor = (ay <= cfg.follow_lateral) & (x > 2 * ay)
+    cr, ct = np.nonzero(corridor)
+    hdiff = np.abs(_wrap_deg(np.degrees(hrad[j[cr], ct] - hrad[i[cr], ct])))
+    corridor[cr, ct] = hdiff <= cfg.follow_max_heading_diff
     # where ``ahead`` is false nothing below matters (f = ahead & onpath), so the on-path
     # tests are evaluated only at (pair, step)s that are ahead
     onpath = corridor.copy()
