@@ -39,9 +39,10 @@ Yield Agent#k       a SUMO yield record to agent k entering the junction in the 
                     SUMO yield whose paths never meet, while the issue's Yield needs paths
                     that intersect; measured, matched pairs are either <= 0.3 m or >= 1.7 m
                     apart); and two cases sumo.py cannot record, since it records at the
-                    target's junction entry and only foes that entered before it: agent k
-                    entering a junction while the target waits inside it (a left turn at
-                    SUMO's internal waiting point), and agent k passing a junction that the
+                    target's junction entry and only foes that entered before it (besides
+                    waits at an internal waiting point, which it records): agent k
+                    entering a junction, at the target's entry step or later, while the
+                    target is inside it, and agent k passing a junction that the
                     target's last lane leads into (the target has not entered it by the
                     window's end: its entry, and any record, come after the window)
 MoveFast/Slow,      reference is SUMO's own speed (scene.velocity) through the same rules
@@ -318,9 +319,10 @@ def _unrecorded_yields(scene, junc, a: int, ahead: set[str]) -> list[int]:
     """Other agents ``a`` may give way to where sumo.py keeps no record (don't care).
 
     sumo.py records a yield when the target *enters* a junction, to foes that entered
-    before it, and only entries inside the window; so it misses (1) a target waiting
-    inside a junction (SUMO's internal waiting point of a left turn) for a foe that enters
-    after the target did or at the same step, and (2) a target that ends the window on a lane leading into a
+    before it, and only entries inside the window (and a wait at a left turn's internal
+    waiting point, to the foes passing it); so it misses (1) a target inside a junction
+    giving way elsewhere than at an internal waiting point to a foe that enters after the
+    target did or at the same step, and (2) a target that ends the window on a lane leading into a
     junction (``ahead``: waiting at the stop line) which another agent crosses in the
     window: its entry, and the record, come after the window.
     """
