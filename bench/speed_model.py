@@ -20,12 +20,19 @@ CPU time instead of the wall clock (less disturbed still).
   ``train_agents_per_s_batch128_1thread`` (batch 128).
 - ``predict_scenes_per_s_1thread``: :meth:`NlcapModel.predict` on 32 Scenes, N = 6
   (collation and the world-frame transform included).
+- ``infer_agents_per_s_reference_1thread`` / ``..._described_reference_1thread``: the
+  sampled / described inference with the language decoder's exact shortcuts switched off
+  (``LanguageContext.fast = False``: every row re-encoded over all its tokens at every step
+  with the plain LSTM, the model's definition), beside the figures above for the speed-up.
+- ``model_load_avg_1min``: the machine's 1-minute load average when the timings ended (on a
+  shared machine every figure moves with it).
 - ``params_<variant>``: parameters that predict (the discriminator, which only trains,
   is ``params_discriminator``).
 """
 
 from __future__ import annotations
 
+import os
 import time
 
 import numpy as np
@@ -92,6 +99,7 @@ def run(quick: bool) -> dict[str, float]:
 
     from nlcap.data import collate
     from nlcap.model import NlcapConfig, NlcapModel
+    from nlcap.model.decoder import LanguageContext
     from nlcap.vocab.base import SyntheticVocabulary
 
     reps = 2 if quick else 5
@@ -150,8 +158,17 @@ def run(quick: bool) -> dict[str, float]:
         m.eval()
         out["predict_scenes_per_s_1thread"] = 32 / _best(
             lambda: m.predict(scenes[:32], 6, seed=0), reps)
+        LanguageContext.fast = False
+        try:
+            out["infer_agents_per_s_reference_1thread"] = agents(big) / infer(m, big)
+            out["infer_agents_per_s_described_reference_1thread"] = agents(big) / infer(
+                m, big, descriptions=big.tokens)
+        finally:
+            LanguageContext.fast = True
     finally:
         torch.set_num_threads(n)
+    if hasattr(os, "getloadavg"):
+        out["model_load_avg_1min"] = round(os.getloadavg()[0], 2)
     return out
 
 

@@ -255,11 +255,13 @@ def plain_map_encoder(enc, lanes_local, lane_attr, lane_mask):
     return out * mask.unsqueeze(-1), mask
 
 
-def test_map_encoder_matches_the_plain_computation():
+@pytest.mark.parametrize("chunk", [2048, 7])
+def test_map_encoder_matches_the_plain_computation(chunk):
     from nlcap.model.encoder import MapEncoder
 
     torch.manual_seed(2)
     enc = MapEncoder(dim=8, attr_dim=4, heads=2)
+    enc.chunk_lanes = chunk  # 30 lanes: one pass, or five passes (the last one short)
     lanes = (torch.randn(3, 2, 5, 6, 2) * 20).requires_grad_(True)
     attr = torch.randn(3, 2, 5, 4)
     mask = torch.rand(3, 2, 5) < 0.7
@@ -374,3 +376,9 @@ def test_uncompact_restores_the_token_order(trim):
     if trim:
         kept = torch.zeros(g, a, m, dtype=torch.bool).scatter_(2, order, True)
         assert (out[~kept] == 0).all()
+    # the order kept (valid tokens first already): the cut positions come back as zeros
+    st = {"order": torch.arange(m - trim).expand(g, a, m - trim), "m": m, "identity": True}
+    out = LanguageContext.uncompact(st, x, dim=3)
+    assert torch.equal(out[..., :m - trim], x) and (out[..., m - trim:] == 0).all()
+    out = LanguageContext.uncompact(st, w, dim=2)
+    assert torch.equal(out[:, :, :m - trim], w) and (out[:, :, m - trim:] == 0).all()

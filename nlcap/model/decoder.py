@@ -171,17 +171,26 @@ class LanguageContext(nn.Module):
         g, a, m, _ = emb.shape
         if a > self.max_agents:
             raise ValueError(f"batch has {a} agent slots, the model was built for {self.max_agents}")
-        order = torch.argsort((~mask).to(torch.int8), dim=-1, stable=True)  # valid first
-        mask_c = torch.gather(mask, -1, order)
+        length = mask.sum(-1)
         # positions past the longest description are masked everywhere: drop them (exact)
-        mm = max(int(mask_c.sum(-1).max()), 1)
-        order, mask_c = order[..., :mm], mask_c[..., :mm]
-        emb_c = torch.gather(emb, 2, order.unsqueeze(-1).expand(g, a, mm, emb.shape[-1]))
+        mm = max(int(length.max()), 1)
+        pos = torch.arange(m, device=mask.device)
+        # the usual layout (<bos> words <eos> <pad>...) has its valid tokens first already
+        identity = bool((mask == (pos < length.unsqueeze(-1))).all())
+        if identity:
+            order = pos[:mm].expand(g, a, mm)
+            mask_c, emb_c, agent_c = mask[..., :mm], emb[..., :mm, :], is_agent[..., :mm]
+        else:
+            order = torch.argsort((~mask).to(torch.int8), dim=-1, stable=True)[..., :mm]
+            mask_c = torch.gather(mask, -1, order)
+            emb_c = torch.gather(emb, 2, order.unsqueeze(-1).expand(g, a, mm, emb.shape[-1]))
+            agent_c = torch.gather(is_agent, -1, order)
         emb_c = emb_c * mask_c.unsqueeze(-1).to(emb.dtype)
-        agent_c = torch.gather(is_agent, -1, order) & mask_c
+        agent_c = agent_c & mask_c
         fast = self.fast
         packed = self.pack_weights(emb.device) if fast else None
-        st = {"order": order, "m": m, "mask": mask_c, "emb": emb_c, "agent": agent_c,
+        st = {"order": order, "identity": identity, "m": m, "mask": mask_c, "emb": emb_c,
+              "agent": agent_c,
               "length": mask_c.sum(-1), "w_agent": None, "packed": packed, "dyn": None,
               "softmax_mask": prepare_mask(mask_c.reshape(g * a, mm), emb.dtype)}
         st["enc"] = self.encode(emb_c, packed)
@@ -302,6 +311,9 @@ class LanguageContext(nn.Module):
         """Put the token dimension ``dim`` of ``x`` (compacted order) back in the original
         order. ``x`` has the shape of ``[G, A, ...]`` with the token axis at ``dim``."""
         order = st["order"]  # [G, A, M'] (M' <= M: trimmed)
+        if st.get("identity"):  # compaction kept the order: only the cut positions are back
+            cut = st["m"] - order.shape[-1]
+            return nn.functional.pad(x, [0, 0] * (x.dim() - 1 - dim) + [0, cut]) if cut else x
         shape = list(order.shape[:2]) + [1] * (x.dim() - 2)
         shape[dim] = order.shape[-1]
         full = list(x.shape)

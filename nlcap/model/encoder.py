@@ -148,20 +148,20 @@ class MapEncoder(nn.Module):
         self.attn = nn.MultiheadAttention(dim, heads, batch_first=True)
         self.norm = nn.LayerNorm(dim)
 
+    #: lanes per pass of the polyline subgraph: its per-segment tensors (P-1 x D per lane)
+    #: then stay in cache; 2048 lanes run about twice as fast on CPU as 16384 in one pass
+    chunk_lanes: int = 2048
+
     def forward(self, lanes_local: torch.Tensor, lane_attr: torch.Tensor,
                 lane_mask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         b, a, k, p, _ = lanes_local.shape
-        x = lanes_local / self.scale
-        w = self.seg1.weight  # [D, 4 + F]: segment ends and lane attributes enter apart
-        seg = torch.cat([x[..., :-1, :], x[..., 1:, :]], dim=-1)  # [B, A, K, P-1, 4]
-        h = seg @ w[:, :4].T
-        h += (lane_attr @ w[:, 4:].T + self.seg1.bias).unsqueeze(-2)
-        h = h.relu_()  # [B, A, K, P-1, D]
-        pooled = self.seg2_pool(h.amax(dim=-2)) + self.seg2.bias  # [B, A, K, D]
-        # max_i relu(W h_i + p) = relu(max_i (W h_i) + p): p is the same for every segment
-        # of a lane (and x -> relu(x + p) is monotone), so add and relu after the max
-        lane = (h @ self.seg2.weight.T).amax(dim=-2)
-        lane = (lane + pooled).relu_() * lane_mask.unsqueeze(-1).to(h.dtype)  # [B, A, K, D]
+        n = b * a * k
+        x = (lanes_local / self.scale).reshape(n, p, 2)
+        attr = lane_attr.reshape(n, -1)
+        parts = [self._polylines(x[i:i + self.chunk_lanes], attr[i:i + self.chunk_lanes])
+                 for i in range(0, n, self.chunk_lanes)]
+        lane = parts[0] if len(parts) == 1 else torch.cat(parts)
+        lane = lane.reshape(b, a, k, self.dim) * lane_mask.unsqueeze(-1).to(lane.dtype)
         lane = torch.cat([self.null.expand(b, a, 1, self.dim), lane], dim=2)
         mask = torch.cat([torch.ones_like(lane_mask[..., :1]), lane_mask], dim=-1)  # [B, A, K+1]
         flat = lane.reshape(b * a, k + 1, self.dim)
@@ -169,9 +169,23 @@ class MapEncoder(nn.Module):
         out = self.norm(flat + out).reshape(b, a, k + 1, self.dim)
         return out * mask.unsqueeze(-1).to(out.dtype), mask
 
+    def _polylines(self, x: torch.Tensor, attr: torch.Tensor) -> torch.Tensor:
+        """The polyline subgraph: points ``[N, P, 2]`` (scaled) and attributes ``[N, F]`` of
+        N lanes -> ``[N, D]``."""
+        w = self.seg1.weight  # [D, 4 + F]: segment ends and lane attributes enter apart
+        seg = torch.cat([x[:, :-1], x[:, 1:]], dim=-1)  # [N, P-1, 4]
+        h = seg @ w[:, :4].T
+        h += (attr @ w[:, 4:].T + self.seg1.bias).unsqueeze(-2)
+        h = h.relu_()  # [N, P-1, D]
+        pooled = self.seg2_pool(h.amax(dim=-2)) + self.seg2.bias  # [N, D]
+        # max_i relu(W h_i + p) = relu(max_i (W h_i) + p): p is the same for every segment
+        # of a lane (and x -> relu(x + p) is monotone), so add and relu after the max
+        return ((h @ self.seg2.weight.T).amax(dim=-2) + pooled).relu_()
+
     def _attend(self, x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
-        """``self.attn(x, x, x, key_padding_mask=~mask, need_weights=False)`` through ``scaled_dot_product_attention`` with the module's weights, about twice as
-        fast on CPU at these sizes. ``mask [N, L]``: True where a key is valid (the null
+        """``self.attn(x, x, x, key_padding_mask=~mask, need_weights=False)`` through
+        ``scaled_dot_product_attention`` with the module's weights, about twice as fast on CPU
+        at these sizes. ``mask [N, L]``: True where a key is valid (the null
         lane always is)."""
         att = self.attn
         n, length, d = x.shape
