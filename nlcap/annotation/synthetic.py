@@ -314,17 +314,15 @@ _FORK_STATE: tuple | None = None  # what forked workers read (set only around a 
 _FORK_SUBCHUNK = 128  # scenes per chunk inside a forked worker
 
 
-def _fork_job(part: list[int]):
-    """One part, in a forked worker: in sub-chunks, so that the temporaries of the first
-    are reused by the next (a fresh process pays a page fault for every page it touches
-    first); the labels do not depend on the chunking."""
-    scenes, cfg, seed, want = _FORK_STATE  # type: ignore[misc]
+def _label_part(scenes, part: list[int], cfg: SyntheticConfig, seed: int, want: bool,
+                size: int):
+    """Label the scenes ``part`` (one (T, n_past, dt) group) in chunks of ``size``; the
+    labels do not depend on the chunking."""
     d: list = []
     r: list = []
     sg: list | None = [] if want else None
-    for k in range(0, len(part), _FORK_SUBCHUNK):
-        d_, r_, sg_ = _annotate_chunk([scenes[i] for i in part[k: k + _FORK_SUBCHUNK]], cfg,
-                                      seed, want)
+    for k in range(0, len(part), size):
+        d_, r_, sg_ = _annotate_chunk([scenes[i] for i in part[k: k + size]], cfg, seed, want)
         d += d_
         r += r_
         if sg is not None:
@@ -332,12 +330,21 @@ def _fork_job(part: list[int]):
     return d, r, sg
 
 
+def _fork_job(part: list[int]):
+    """One share, in a forked worker: in small chunks, so that the temporaries of the first
+    are reused by the next (a fresh process pays a page fault for every page it touches
+    first)."""
+    scenes, cfg, seed, want = _FORK_STATE  # type: ignore[misc]
+    return _label_part(scenes, part, cfg, seed, want, min(cfg.chunk_scenes, _FORK_SUBCHUNK))
+
+
 def annotate(scenes: Sequence[Scene] | Iterable[Scene], config: SyntheticConfig | None = None,
              seed: int = 0, return_segments: bool = False, workers: int = 1) -> Annotation:
     """Run every filter and the chain over ``scenes``; see :class:`Annotation`.
 
-    ``workers > 1`` labels chunks in that many forked processes (POSIX; elsewhere, or for a
-    single chunk, it runs in this process). The result does not depend on ``workers``.
+    ``workers > 1`` splits each group of scenes into that many equal shares: this process
+    labels one while forked processes label the others (POSIX; elsewhere, or for fewer
+    than 64 scenes a share, it all runs here). The result does not depend on ``workers``.
     """
     global _FORK_STATE
     cfg = config or SyntheticConfig()
@@ -349,33 +356,31 @@ def annotate(scenes: Sequence[Scene] | Iterable[Scene], config: SyntheticConfig 
     groups: dict[tuple, list[int]] = {}
     for i, s in enumerate(scenes):
         groups.setdefault((s.n_steps, s.n_past, round(s.dt, 9)), []).append(i)
-    size = cfg.chunk_scenes
-    if workers > 1:
-        size = max(64, min(size, -(-len(scenes) // workers)))
-    parts = [idx[k: k + size] for idx in groups.values() for k in range(0, len(idx), size)]
     import multiprocessing as mp
 
-    if workers > 1 and len(parts) > 1 and "fork" in mp.get_all_start_methods():
-        # this process labels every w-th part itself while w - 1 forked ones do the rest
-        w = min(workers, len(parts))
-        mine = list(range(0, len(parts), w))
-        theirs = [k for k in range(len(parts)) if k % w]
+    w = max(1, workers) if "fork" in mp.get_all_start_methods() else 1
+    shares = [idx[k: k + size] for idx in groups.values()
+              for size in [max(64, -(-len(idx) // w))] for k in range(0, len(idx), size)]
+    if w > 1 and len(shares) > 1:
+        w = min(w, len(shares))
+        mine = list(range(0, len(shares), w))
+        theirs = [k for k in range(len(shares)) if k % w]
         _FORK_STATE = (scenes, cfg, seed, return_segments)
-        results = [None] * len(parts)
+        results: list[Any] = [None] * len(shares)
         try:
             with mp.get_context("fork").Pool(w - 1) as pool:
-                pending = pool.map_async(_fork_job, [parts[k] for k in theirs], chunksize=1)
+                pending = pool.map_async(_fork_job, [shares[k] for k in theirs], chunksize=1)
                 for k in mine:
-                    results[k] = _annotate_chunk([scenes[i] for i in parts[k]], cfg, seed,
-                                                 return_segments)
+                    results[k] = _label_part(scenes, shares[k], cfg, seed, return_segments,
+                                             cfg.chunk_scenes)
                 for k, r in zip(theirs, pending.get()):
                     results[k] = r
         finally:
             _FORK_STATE = None
     else:
-        results = [_annotate_chunk([scenes[i] for i in part], cfg, seed, return_segments)
-                   for part in parts]
-    for part, (d, r, sg) in zip(parts, results):
+        results = [_label_part(scenes, part, cfg, seed, return_segments, cfg.chunk_scenes)
+                   for part in shares]
+    for part, (d, r, sg) in zip(shares, results):
         for j, i in enumerate(part):
             desc[i] = d[j]
             reasons[i] = r[j]
