@@ -382,3 +382,35 @@ def test_uncompact_restores_the_token_order(trim):
     assert torch.equal(out[..., :m - trim], x) and (out[..., m - trim:] == 0).all()
     out = LanguageContext.uncompact(st, w, dim=2)
     assert torch.equal(out[:, :, :m - trim], w) and (out[:, :, m - trim:] == 0).all()
+
+
+def test_masked_softmax_matches_the_written_out_definition():
+    """The clamp at 0 replaces zeroing the masked entries: same values, same gradients, also
+    with huge scores on masked entries and rows with nothing valid."""
+    from nlcap.model.encoder import NEG, masked_softmax, prepare_mask
+
+    torch.manual_seed(6)
+    s = (torch.randn(50, 9) * 30).requires_grad_(True)
+    mask = torch.rand(50, 9) < 0.6
+    mask[:3] = False
+    with torch.no_grad():
+        s[~mask] += 1e6  # masked entries far above the valid ones
+
+    def plain(scores, m):
+        top = scores.masked_fill(~m, NEG).amax(dim=-1, keepdim=True)
+        top = torch.where(top > NEG / 2, top, torch.zeros_like(top)).detach()
+        x = (scores - top).masked_fill(~m, 0.0).clamp(min=-80.0)
+        e = torch.exp(x) * m.to(scores.dtype)
+        return e / e.sum(dim=-1, keepdim=True).clamp_min(1e-30)
+
+    wt = torch.randn(50, 9)
+    res = []
+    for f in (lambda: masked_softmax(s, mask), lambda: masked_softmax(s, prepare_mask(mask)),
+              lambda: plain(s, mask)):
+        s.grad = None
+        y = f()
+        (y * wt).sum().backward()
+        res.append((y.detach(), s.grad.clone()))
+    for y, g in res[:2]:
+        assert torch.equal(y, res[2][0]) and torch.equal(g, res[2][1])
+    assert (res[2][0][:3] == 0).all() and torch.isfinite(res[2][1]).all()

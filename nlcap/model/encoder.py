@@ -51,7 +51,9 @@ def masked_softmax(scores: torch.Tensor, mask: torch.Tensor | PreparedMask,
         mask = prepare_mask(mask, scores.dtype)
     top = scores.masked_fill(mask.off, NEG).amax(dim=dim, keepdim=True)
     top = torch.where(top > NEG / 2, top, 0.0).detach()
-    x = (scores - top).masked_fill(mask.off, 0.0).clamp(min=-80.0)
+    # valid entries are <= 0 here already; clamping masked ones at 0 keeps exp finite
+    # (they are multiplied by 0 next), as setting them to 0 would
+    x = (scores - top).clamp(min=-80.0, max=0.0)
     e = torch.exp(x) * mask.on
     return e / e.sum(dim=dim, keepdim=True).clamp_min(1e-30)
 
