@@ -549,17 +549,11 @@ def _wrap_deg(a):
     return (a + 180.0) % 360.0 - 180.0
 
 
-def _scene_links(lanes: list, n_lanes: np.ndarray) -> np.ndarray:
-    """Per scene (``n_lanes`` of the flat ``lanes`` each): does any lane carry a left /
-    right neighbour link?"""
-    L = len(lanes)
-    has = np.zeros(L + 1, np.int64)
-    for side in ("left_neighbor", "right_neighbor"):
-        ids = np.fromiter(map(operator.attrgetter(side), lanes), object, L)
-        has[1:] += np.not_equal(ids, None)  # elementwise "is not None" (ids are str or None)
-    cum = np.cumsum(has)
-    ends = np.cumsum(n_lanes)
-    return (cum[ends] - cum[ends - n_lanes]) > 0
+def _scene_links(scenes) -> np.ndarray:
+    """Per scene: does any lane carry a left / right neighbour link? (``any`` stops at the
+    first such lane: most scenes are decided by their first lanes)"""
+    return np.array([any(ln.left_neighbor is not None or ln.right_neighbor is not None
+                         for ln in s.lanes) for s in scenes], bool)
 
 
 def _point_seg(px, py, ax, ay, bx, by, want_side=True):
@@ -935,7 +929,7 @@ def _lanes(ch: _Chunk, cfg: SyntheticConfig, elig: np.ndarray, heading: np.ndarr
     # each agent's candidate segments (sorted by agent, then segment): _start_lanes' searches
     # near one of the agent's points are a subset of these
     pair_off = np.concatenate([[0], np.cumsum(np.bincount(li, minlength=len(ag)))])
-    links = _scene_links(lanes, nl)
+    links = _scene_links(scenes)
     Px = np.where(V, P[..., 0], 0)
     Py = np.where(V, P[..., 1], 0)
     sar, sbr = sa[ri], sb[ri]
@@ -1562,7 +1556,6 @@ def _extensions(ch: _Chunk, cfg: SyntheticConfig, lane, agents: np.ndarray, forw
     if not len(sub):
         return empty
     rows_a = cand[sub]
-    rows = rows_a.tolist()
     L = poly.shape[1]
     a = agents[rows_a]
     st = step[rows_a]
@@ -1612,15 +1605,14 @@ def _extensions(ch: _Chunk, cfg: SyntheticConfig, lane, agents: np.ndarray, forw
     P = np.zeros((n, E, 2), np.float32)
     Tt = np.zeros((n, E))
     ok = np.zeros((n, E), bool)
-    cnt = okq.sum(1)
-    for r, k in enumerate(rows):
-        c = int(cnt[r])
-        if c == 0:
-            continue
-        if forward:
-            P[k, :c], Tt[k, :c], ok[k, :c] = ext[r, :c], tt[r, :c], True
-        else:  # far to near, right-aligned
-            P[k, E - c:], Tt[k, E - c:], ok[k, E - c:] = ext[r, :c][::-1], tt[r, :c][::-1], True
+    # okq is a prefix of each row: forward rows start at column 0; backward ones run far
+    # to near, right-aligned (column E - 1 is the nearest point)
+    rr, cc = np.nonzero(okq)
+    dest = rows_a[rr]
+    dc = cc if forward else E - 1 - cc
+    P[dest, dc] = ext[rr, cc]
+    Tt[dest, dc] = tt[rr, cc]
+    ok[dest, dc] = True
     return P, Tt, ok
 
 
