@@ -40,8 +40,8 @@ def reference(monkeypatch):
 
 
 def ids(*words, bos=True, eos=True) -> list[int]:
-    out = ([VOCAB.bos_id] if bos else []) + [VOCAB.stoi[w] if w in VOCAB.stoi else w
-                                              for w in words] + ([VOCAB.eos_id] if eos else [])
+    out = ([VOCAB.bos_id] if bos else []) + [VOCAB.stoi.get(w, w) for w in words] + \
+        ([VOCAB.eos_id] if eos else [])
     return (out + [VOCAB.pad_id] * M)[:M]
 
 
@@ -68,9 +68,11 @@ def scene(i: int, n_agents: int):
 
     rng = np.random.default_rng(i)
     t = TP + TF
-    pos = np.cumsum(rng.normal(0.6, 0.3, (n_agents, t, 2)), axis=1) + rng.normal(0, 6, (n_agents, 1, 2))
+    pos = np.cumsum(rng.normal(0.6, 0.3, (n_agents, t, 2)), axis=1) + \
+        rng.normal(0, 6, (n_agents, 1, 2))
     d = np.diff(pos, axis=1)
-    head = np.concatenate([np.arctan2(d[:, :1, 1], d[:, :1, 0]), np.arctan2(d[..., 1], d[..., 0])], 1)
+    head = np.concatenate([np.arctan2(d[:, :1, 1], d[:, :1, 0]),
+                           np.arctan2(d[..., 1], d[..., 0])], 1)
     lanes = tuple(Lane(f"l{k}", np.stack([np.linspace(-30, 30, 6), np.full(6, 3.5 * k)], -1))
                   for k in range(3))
     return Scene(scenario_id=f"s{i}", source="test", dt=0.1, n_past=TP,
@@ -81,10 +83,11 @@ def scene(i: int, n_agents: int):
 
 
 def config(variant: str = "ours", **kw) -> NlcapConfig:
-    base = dict(future_steps=TF, past_steps=TP, max_lanes=4, lane_points=6, lanes_per_agent=3,
-                map_dim=8, map_heads=2, agent_hidden=8, agent_out=8, gnn_layers=1, noise_dim=4,
-                decoder_hidden=8, discriminator_hidden=8, attention_hidden=4, dropout=0.0,
-                n_samples=3, max_tokens=M)
+    base = {"future_steps": TF, "past_steps": TP, "max_lanes": 4, "lane_points": 6,
+            "lanes_per_agent": 3, "map_dim": 8, "map_heads": 2, "agent_hidden": 8,
+            "agent_out": 8, "gnn_layers": 1, "noise_dim": 4, "decoder_hidden": 8,
+            "discriminator_hidden": 8, "attention_hidden": 4, "dropout": 0.0, "n_samples": 3,
+            "max_tokens": M}
     base.update(kw)
     return NlcapConfig.for_vocabulary(VOCAB, variant, **base)
 
@@ -270,7 +273,7 @@ def test_map_encoder_matches_the_plain_computation(chunk):
     for f in (enc, lambda *x: plain_map_encoder(enc, *x)):
         enc.zero_grad()
         lanes.grad = None
-        out, m = f(lanes, attr, mask)
+        out, _ = f(lanes, attr, mask)
         (out * torch.linspace(-1, 1, out.shape[-1])).sum().backward()
         res.append([out.detach(), lanes.grad.clone()] + [p.grad.clone() for p in enc.parameters()])
     for x, y in zip(*res):
@@ -295,7 +298,9 @@ def test_discriminator_step_loop_matches_the_fused_lstm():
         last = past[:, -1] * pv[:, -1:].to(past.dtype)
         x = d._features(fut, fv.unsqueeze(1).expand(r, k, tf), last.unsqueeze(1),
                         pv[:, -1:].expand(r, k))
-        rep = lambda s: s.unsqueeze(2).expand(1, r, k, s.shape[-1]).reshape(1, r * k, -1)  # noqa: E731
+        def rep(s):
+            return s.unsqueeze(2).expand(1, r, k, s.shape[-1]).reshape(1, r * k, -1)
+
         out, _ = d.lstm(x.reshape(r * k, tf, -1), (rep(h).contiguous(), rep(c).contiguous()))
         return d.head(out[:, -1]).reshape(r, k)
 

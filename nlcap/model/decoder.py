@@ -190,8 +190,8 @@ class LanguageContext(nn.Module):
         fast = self.fast
         packed = self.pack_weights(emb.device) if fast else None
         st = {"order": order, "identity": identity, "m": m, "mask": mask_c, "emb": emb_c,
-              "agent": agent_c,
-              "length": mask_c.sum(-1), "w_agent": None, "packed": packed, "dyn": None,
+              "agent": agent_c, "length": mask_c.sum(-1), "w_agent": None, "packed": packed,
+              "dyn": None,
               "softmax_mask": prepare_mask(mask_c.reshape(g * a, mm), emb.dtype)}
         st["enc"] = self.encode(emb_c, packed)
         if self.agent_attention and bool(agent_c.any()):
@@ -217,11 +217,12 @@ class LanguageContext(nn.Module):
         and padded to a multiple of the packing factor with empty rows; ``emb [S, R, E]`` is
         each suffix's embeddings (zeros past the suffix; the agent tokens' are replaced at
         each step); the K agent tokens are at ``tok [K]`` in ``emb`` flattened to
-        ``[S * R, E]``, their agent-attention weights ``tok_w [K, 1, A]``; ``tok_rows [K * A]`` the decoder rows
-        (agent x sample) of each token's group; ``h, c [R, C]`` is the LSTM state
-        before the first agent token, ``dest [S * R]`` where each output lands in the
-        flattened ``[G * A * M' + 1, C]`` encoding (the last row takes the padding) and
-        ``enc`` that encoding with the unchanging outputs in place."""
+        ``[S * R, E]``, their agent-attention weights are ``tok_w [K, 1, A]`` and
+        ``tok_rows [K * A]`` are the decoder rows (agent x sample) of each token's group;
+        ``h, c [R, C]`` is the LSTM state before the first agent token, ``dest [S * R]``
+        where each output lands in the flattened ``[G * A * M' + 1, C]`` encoding (the last
+        row takes the padding) and ``enc`` that encoding with the unchanging outputs in
+        place."""
         emb_c, agent_c, w_agent, packed = st["emb"], st["agent"], st["w_agent"], st["packed"]
         g, a, mm, e = emb_c.shape
         r, dev = g * a, emb_c.device
@@ -260,8 +261,8 @@ class LanguageContext(nn.Module):
             h, cc = h.index_copy(0, sel, hb), cc.index_copy(0, sel, cb)
         enc = torch.cat([st["enc"].reshape(r * mm, -1), x.new_zeros(1, c)])
         return {"emb": x.reshape(n * rp, e), "shape": (n, rp, e), "tok": tj * rp + ti,
-                "tok_rows": tok_rows.reshape(-1), "tok_w": tok_w, "h": h, "c": cc, "dest": dest.reshape(-1),
-                "enc": enc}
+                "tok_rows": tok_rows.reshape(-1), "tok_w": tok_w, "h": h, "c": cc,
+                "dest": dest.reshape(-1), "enc": enc}
 
     def step(self, st: dict, h_prev: torch.Tensor, agent_mask: torch.Tensor
              ) -> tuple[torch.Tensor, torch.Tensor]:
