@@ -390,8 +390,8 @@ def test_uncompact_restores_the_token_order(trim):
 
 
 def test_masked_softmax_matches_the_written_out_definition():
-    """The clamp at 0 replaces zeroing the masked entries: same values, same gradients, also
-    with huge scores on masked entries and rows with nothing valid."""
+    """Same values and gradients as the written-out definition, also with huge scores on
+    masked entries and rows with nothing valid; NaN or inf in masked entries never leaks."""
     from nlcap.model.encoder import NEG, masked_softmax, prepare_mask
 
     torch.manual_seed(6)
@@ -419,3 +419,8 @@ def test_masked_softmax_matches_the_written_out_definition():
     for y, g in res[:2]:
         assert torch.equal(y, res[2][0]) and torch.equal(g, res[2][1])
     assert (res[2][0][:3] == 0).all() and torch.isfinite(res[2][1]).all()
+    bad = torch.tensor([[1.0, float("nan"), 2.0, float("inf"), -float("inf")]])
+    keep = torch.tensor([[True, False, True, False, False]])
+    y = masked_softmax(bad, keep)
+    assert torch.isfinite(y).all() and y[0, 1] == 0 and y[0, 3] == 0
+    assert torch.allclose(y[0, [0, 2]], torch.softmax(torch.tensor([1.0, 2.0]), 0))

@@ -608,7 +608,7 @@ def test_real_samples(name, sub, capsys):
     assert st["token_counts"]["LaneKeep"] > 0
 
 
-def test_families_chain_keeps_concurrent_words_in_order_and_capped():
+def test_families_chain_keeps_concurrent_words_and_caps():
     from nlcap.annotation.synthetic import FAMILIES
 
     sc = many_scenes(30, seed=1)

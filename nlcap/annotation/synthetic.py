@@ -108,8 +108,9 @@ TOK = {t: i for i, t in enumerate(SEGMENT_TOKENS) if t}
 OPPOSITES = (("TurnLeft", "TurnRight"), ("SpeedUp", "SlowDown"),
              ("LaneChangeLeft", "LaneChangeRight"))
 LANE_TOKENS = ("LaneKeep", "LaneChangeLeft", "LaneChangeRight")
-#: Word families for ``SyntheticConfig(chain="families")``: one label per step within a
-#: family (except interaction, where Follow and Yield may overlap), in tie order.
+#: Word families for ``SyntheticConfig(chain="families")``, in tie order. Within a family
+#: there is one label per step, except interaction, where Follow and Yield segments may
+#: overlap: that family's chain keeps one of them (the paper's rule, inside the family).
 FAMILIES = (("MoveFast", "MoveSlow", "Stop"), ("SpeedUp", "SlowDown"), ("TurnLeft", "TurnRight"),
             LANE_TOKENS, ("Follow", "Yield"))
 CHAINS = ("paper", "families")
@@ -359,8 +360,10 @@ def annotate(scenes: Sequence[Scene] | Iterable[Scene], config: SyntheticConfig 
     import multiprocessing as mp
 
     w = max(1, workers) if "fork" in mp.get_all_start_methods() else 1
-    shares = [idx[k: k + size] for idx in groups.values()
-              for size in [max(64, -(-len(idx) // w))] for k in range(0, len(idx), size)]
+    shares = []  # each group split into w near-equal parts of at least 64 scenes
+    for idx in groups.values():
+        size = max(64, -(-len(idx) // w))
+        shares += [idx[k: k + size] for k in range(0, len(idx), size)]
     if w > 1 and len(shares) > 1:
         w = min(w, len(shares))
         mine = list(range(0, len(shares), w))
@@ -791,7 +794,8 @@ def _annotate_chunk(scenes: list[Scene], cfg: SyntheticConfig, seed: int, want_s
         order = np.lexsort((h, S, group))
         A, S, E, TK, ref_slot, words, group, fam = (x[order] for x in (
             A, S, E, TK, ref_slot, words, group, fam))
-        chosen = _greedy_chain(group, S, E, words, len(A) + 1, N * len(FAMILIES), None, T)
+        # a chain takes segments that start after each other's end: at most T of them
+        chosen = _greedy_chain(group, S, E, words, T, N * len(FAMILIES), None, T)
         # merge the family chains in order of start (ties: family order), then cap
         ci = np.nonzero(chosen)[0]
         ci = ci[np.lexsort((fam[ci], S[ci], A[ci]))]

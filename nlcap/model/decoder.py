@@ -24,7 +24,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from .encoder import masked_softmax, prepare_mask
+from .encoder import lstm_seq, lstm_step, lstm_weights, masked_softmax, prepare_mask
 
 
 class TokenEmbedding(nn.Module):
@@ -146,8 +146,7 @@ class LanguageContext(nn.Module):
             state = (z, z)
         else:
             state = tuple(s.reshape(1, rows, k * c) for s in state)
-        out, h, cc = torch.lstm(x.reshape(n, rows, k * e), state, packed["weights"], True, 1,
-                                0.0, torch.is_grad_enabled(), False, False)
+        out, h, cc = lstm_seq(x.reshape(n, rows, k * e), state, packed["weights"])
         out = out.reshape(n, r + pad, c)
         h, cc = h.reshape(r + pad, c), cc.reshape(r + pad, c)
         if pad:
@@ -365,11 +364,7 @@ class TrajectoryDecoder(nn.Module):
         disp, pos = v0, torch.zeros_like(v0)
         vb = v0 + self.out.bias  # disp = v0 + out(h) = (v0 + b) + W h
         wout = self.out.weight.t()
-        cell = [self.cell.weight_ih_l0, self.cell.weight_hh_l0, self.cell.bias_ih_l0,
-                self.cell.bias_hh_l0]
-        # the same LSTM step either way: under autograd the LSTMCell kernel's backward is
-        # faster at training batch sizes, without it the fused nn.LSTM kernel
-        grad = torch.is_grad_enabled()
+        cell = lstm_weights(self.cell)  # stepped by lstm_step (it picks the faster kernel)
         out, weights = [], []
         for _ in range(self.future_steps):
             ctx, w = self.context.step(ctx_state, h.reshape(g, a, hsz), agent_mask)
@@ -378,12 +373,7 @@ class TrajectoryDecoder(nn.Module):
             else:
                 x = torch.cat([self.state(torch.cat([pos / self.scale, disp], -1)),
                                ctx.reshape(r, -1)], dim=-1)
-            if grad:
-                h, c = torch.lstm_cell(x, (h, c), *cell)
-            else:
-                _, h, c = torch.lstm(x.unsqueeze(0), (h.unsqueeze(0), c.unsqueeze(0)), cell,
-                                     True, 1, 0.0, False, False, False)
-                h, c = h[0], c[0]
+            h, c = lstm_step(x, h, c, cell)
             disp = torch.addmm(vb, h, wout)
             pos = pos + disp
             out.append(pos)

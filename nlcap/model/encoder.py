@@ -32,6 +32,36 @@ class PreparedMask(NamedTuple):
     on: torch.Tensor  # the mask as 0/1 in the scores' dtype
 
 
+def lstm_weights(lstm: nn.LSTM) -> list[torch.Tensor]:
+    """A one-layer ``nn.LSTM``'s weights in the order :func:`lstm_seq` takes them."""
+    return [lstm.weight_ih_l0, lstm.weight_hh_l0, lstm.bias_ih_l0, lstm.bias_hh_l0]
+
+
+def lstm_seq(x: torch.Tensor, state: tuple[torch.Tensor, torch.Tensor],
+             weights: list[torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """One-layer LSTM over sequence-first ``x [T, R, I]`` from ``state`` (``h, c``, each
+    ``[1, R, H]``) with ``weights`` (:func:`lstm_weights` order): ``(out [T, R, H], h, c)``.
+
+    The fused kernel that ``nn.LSTM`` calls, called directly: the module's Python wrapper
+    (checks, flattening, permutes) costs more than the kernel at the sizes used here. The
+    positional flags of ``torch.lstm`` are has_biases, num_layers, dropout, train,
+    bidirectional, batch_first. ``train`` follows autograd, not the module's mode: the
+    kernel keeps what its backward needs only when it is set, and dropout is 0 anyway.
+    """
+    return torch.lstm(x, state, weights, True, 1, 0.0, torch.is_grad_enabled(), False, False)
+
+
+def lstm_step(x: torch.Tensor, h: torch.Tensor, c: torch.Tensor, weights: list[torch.Tensor]
+              ) -> tuple[torch.Tensor, torch.Tensor]:
+    """One step of that LSTM on ``x [R, I]``, ``h, c [R, H]`` -> ``(h, c)``. The same math
+    through two kernels: under autograd the LSTMCell one (its backward is faster at
+    training batch sizes), without it the fused sequence one (faster forward)."""
+    if torch.is_grad_enabled():
+        return torch.lstm_cell(x, (h, c), *weights)
+    _, h, c = lstm_seq(x.unsqueeze(0), (h.unsqueeze(0), c.unsqueeze(0)), weights)
+    return h[0], c[0]
+
+
 def prepare_mask(mask: torch.Tensor, dtype: torch.dtype = torch.float32) -> PreparedMask:
     mask = mask.bool()
     return PreparedMask(~mask, mask.to(dtype))
@@ -51,9 +81,9 @@ def masked_softmax(scores: torch.Tensor, mask: torch.Tensor | PreparedMask,
         mask = prepare_mask(mask, scores.dtype)
     top = scores.masked_fill(mask.off, NEG).amax(dim=dim, keepdim=True)
     top = torch.where(top > NEG / 2, top, 0.0).detach()
-    # valid entries are <= 0 here already; clamping masked ones at 0 keeps exp finite
-    # (they are multiplied by 0 next), as setting them to 0 would
-    x = (scores - top).clamp(min=-80.0, max=0.0)
+    # valid entries are <= 0 here already; masked ones are set to 0 (whatever they held,
+    # NaN included) so exp stays finite, and multiplied by 0 next
+    x = (scores - top).clamp(min=-80.0, max=0.0).masked_fill(mask.off, 0.0)  # NaN/inf too
     e = torch.exp(x) * mask.on
     return e / e.sum(dim=dim, keepdim=True).clamp_min(1e-30)
 
@@ -272,10 +302,7 @@ class AgentEncoder(nn.Module):
                        ctx.unsqueeze(0).expand(tp, b, a, ctx.shape[-1]) * vt], dim=-1)
         lstm = self.lstm
         z = x.new_zeros(1, b * a, lstm.hidden_size)
-        _, h, _ = torch.lstm(x.reshape(tp, b * a, -1), (z, z),
-                             [lstm.weight_ih_l0, lstm.weight_hh_l0, lstm.bias_ih_l0,
-                              lstm.bias_hh_l0], True, 1, 0.0, torch.is_grad_enabled(), False,
-                             False)
+        _, h, _ = lstm_seq(x.reshape(tp, b * a, -1), (z, z), lstm_weights(lstm))
         return self.out(h[0]).reshape(b, a, -1)
 
 

@@ -26,6 +26,8 @@ from __future__ import annotations
 import torch
 from torch import nn
 
+from .encoder import lstm_step, lstm_weights
+
 #: float32 bounds for the uniform draw: -log(-log(U)) stays finite (about -3.1 .. 16.6).
 U_LOW, U_HIGH = 1e-10, 1.0 - 1e-7
 #: logits are clamped to this magnitude before sampling so that (logits + g) / tau is finite.
@@ -109,9 +111,15 @@ class SentenceGenerator(nn.Module):
             mask[1:, [bos_id, pad_id, *forbid]] = -LOGIT_CLAMP
         self.register_buffer("layout_mask", mask)  # saved: from_pretrained rebuilds on meta
 
-    def _constrain(self, logits: torch.Tensor, slots: slice | int) -> torch.Tensor:
+    def _constrain(self, logits: torch.Tensor, slots: slice | int,
+                   keep: torch.Tensor | None = None) -> torch.Tensor:
+        """Impose the layout on ``logits`` of ``slots``: forbidden tokens get
+        -LOGIT_CLAMP. ``keep`` (``layout_mask == 0`` as the logits' dtype, all slots) may be
+        passed in when it serves many calls."""
         lm = self.layout_mask[slots]
-        return logits * (lm == 0).to(logits.dtype) + lm
+        if keep is None:
+            return logits * (lm == 0).to(logits.dtype) + lm
+        return logits * keep[slots] + lm
 
     def forward(self, h0: torch.Tensor, z: torch.Tensor,
                 reference: torch.Tensor | None = None) -> torch.Tensor:
@@ -147,21 +155,14 @@ class SentenceGenerator(nn.Module):
         hid = self.out.in_features
         h = c = x.new_zeros(r, hid)
         prev = x.new_zeros(r, hid)
-        lstm = self.lstm
-        w = [lstm.weight_ih_l0, lstm.weight_hh_l0, lstm.bias_ih_l0, lstm.bias_hh_l0]
-        grad = torch.is_grad_enabled()
-        keep = (self.layout_mask == 0).to(x.dtype)  # _constrain, once for all slots
+        w = lstm_weights(self.lstm)
+        keep = (self.layout_mask == 0).to(x.dtype)  # for _constrain, once for all slots
         all_logits, all_ids, all_hot = [], [], []
         for t in range(self.max_tokens):
-            # one step of self.lstm (under autograd the LSTMCell kernel: faster backward)
+            # one step of self.lstm
             xt = torch.cat([x, prev], dim=-1)
-            if grad:
-                h, c = torch.lstm_cell(xt, (h, c), *w)
-            else:
-                _, h, c = torch.lstm(xt.unsqueeze(0), (h.unsqueeze(0), c.unsqueeze(0)), w,
-                                     True, 1, 0.0, False, False, False)
-                h, c = h[0], c[0]
-            lg = self.out(self.drop(h)) * keep[t] + self.layout_mask[t]
+            h, c = lstm_step(xt, h, c, w)
+            lg = self._constrain(self.out(self.drop(h)), t, keep)
             ids, hot = gumbel_sample(lg, tau, hard_grad=hard_grad, generator=generator,
                                      greedy=greedy)
             prev = self.token_in(ids) if hot is None else hot @ self.token_in.weight

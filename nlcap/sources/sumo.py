@@ -498,8 +498,7 @@ def chunk_events(ch: Chunk) -> Events:
             sp = ch.speed[v_t, a0: s_t + 1][ch.valid[v_t, a0: s_t + 1]]
             if sp.size < 2:
                 continue
-            slowed = sp.min() < 0.8 * sp[0] or sp.min() < 2.0
-            if not slowed:
+            if not _slowed(sp):
                 continue
             for s_o, v_o, l_o in passes[:k]:
                 if v_o != v_t and s_t - 50 <= s_o < s_t and (l_t, l_o) in pairs:
@@ -521,13 +520,25 @@ def chunk_events(ch: Chunk) -> Events:
         for v_t in waiting.tolist():
             for a, b in _runs(on_first[v_t] & ch.valid[v_t]):
                 sp = ch.speed[v_t, a: b + 1]
-                if not (sp.min() < 0.8 * sp[0] or sp.min() < 2.0):
+                if not _slowed(sp):
                     continue
                 seen = on_foe[:, a: b + 1] & ch.valid[:, a: b + 1]
                 for v_o in np.flatnonzero(seen.any(1)).tolist():
                     if v_o != v_t:
                         ylds[v_t].append((a + int(np.argmax(seen[v_o])), v_o))
     return Events(lcs, juns, stops, ylds)
+
+
+#: A recorded yield needs the vehicle to have slowed on its approach: its least speed there
+#: below this fraction of its speed at the approach's start, or below YIELD_SLOW_SPEED.
+YIELD_SLOW_FRACTION = 0.8
+YIELD_SLOW_SPEED = 2.0  # m/s
+
+
+def _slowed(speeds: np.ndarray) -> bool:
+    """The yield record's slow-down rule on one approach's speeds (m/s, in time order)."""
+    return bool(speeds.min() < YIELD_SLOW_FRACTION * speeds[0]
+                or speeds.min() < YIELD_SLOW_SPEED)
 
 
 def _leader_runs(lead: np.ndarray, vehicles: list[str]) -> list[list]:
