@@ -96,3 +96,31 @@ def test_stratified_choice_respects_shares():
     out = sumo._stratified(cands, SimConfig(windows_per_chunk=20), rng)
     kinds = [k for _, _, k in out]
     assert len(out) == 20 and kinds.count("junction") == 5  # short kind: all of it
+
+
+NET_WITH_WAITING_POINT = """<net>
+  <edge id="in" from="A" to="J"><lane id="in_0" index="0" shape="0,0 10,0"/></edge>
+  <edge id="out" from="J" to="B"><lane id="out_0" index="0" shape="12,2 12,10"/></edge>
+  <edge id="foe" from="C" to="J"><lane id="foe_0" index="0" shape="24,0 14,0"/></edge>
+  <edge id=":J_0" function="internal"><lane id=":J_0_0" index="0" shape="10,0 11,0.5"/></edge>
+  <edge id=":J_3" function="internal"><lane id=":J_3_0" index="0" shape="11,0.5 12,2"/></edge>
+  <edge id=":J_1" function="internal"><lane id=":J_1_0" index="0" shape="14,0 10,0.2"/></edge>
+  <junction id="J" type="priority" incLanes="in_0 foe_0" intLanes=":J_0_0 :J_1_0">
+    <request index="0" response="10" foes="10"/>
+    <request index="1" response="00" foes="01"/>
+  </junction>
+  <junction id=":J_3_0" type="internal" incLanes=":J_0_0 foe_0" intLanes=":J_1_0"/>
+  <connection from="in" to="out" fromLane="0" toLane="0" via=":J_0_0" dir="l"/>
+  <connection from=":J_0" to="out" fromLane="0" toLane="0" via=":J_3_0" dir="l"/>
+</net>
+"""
+
+
+def test_read_net_records_the_foes_of_an_internal_waiting_point(tmp_path):
+    """A left turn's first internal lane waits at the internal junction for the foe
+    internal lanes listed there (SUMO: "waiting within the intersection")."""
+    path = tmp_path / "net.xml"
+    path.write_text(NET_WITH_WAITING_POINT)
+    net = sumo.read_net(path)
+    assert net.wait_foes == {":J_0_0": {":J_1_0"}}
+    assert (0, 1) in net.must_yield["J"] and (1, 0) not in net.must_yield["J"]
