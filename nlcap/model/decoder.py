@@ -111,7 +111,7 @@ class LanguageContext(nn.Module):
         lstm = self.token_encoder
         h, e = lstm.hidden_size, lstm.input_size
         k = max(1, 16 // max(h, e))
-        params = [lstm.weight_ih_l0, lstm.weight_hh_l0, lstm.bias_ih_l0, lstm.bias_hh_l0]
+        params = lstm_weights(lstm)
         if device.type != "cpu" or k <= 1:
             return {"k": 1, "weights": params}
         eye = torch.eye(k, dtype=lstm.weight_hh_l0.dtype, device=device)

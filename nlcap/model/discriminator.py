@@ -15,7 +15,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from .encoder import step_displacements
+from .encoder import lstm_weights, step_displacements
 
 
 class TrajectoryDiscriminator(nn.Module):
@@ -47,7 +47,7 @@ class TrajectoryDiscriminator(nn.Module):
         1.5 times faster on CPU than the fused kernel's at these sizes; else the fused
         kernel."""
         lstm = self.lstm
-        w = [lstm.weight_ih_l0, lstm.weight_hh_l0, lstm.bias_ih_l0, lstm.bias_hh_l0]
+        w = lstm_weights(lstm)
         tracked = x.requires_grad or any(p.requires_grad for p in w) or (
             state is not None and any(s.requires_grad for s in state))
         if not (torch.is_grad_enabled() and tracked):
