@@ -114,10 +114,9 @@ LANE_TOKENS = ("LaneKeep", "LaneChangeLeft", "LaneChangeRight")
 FAMILIES = (("MoveFast", "MoveSlow", "Stop"), ("SpeedUp", "SlowDown"), ("TurnLeft", "TurnRight"),
             LANE_TOKENS, ("Follow", "Yield"))
 CHAINS = ("paper", "families")
-_FAMILY_OF = np.zeros(len(SEGMENT_TOKENS), np.int64)
-for _f, _toks in enumerate(FAMILIES):
-    for _t in _toks:
-        _FAMILY_OF[TOK[_t]] = _f
+#: family index of each segment token code (code 0, no token, never reaches the chain)
+_FAMILY_OF = np.array([next((f for f, toks in enumerate(FAMILIES) if t in toks), 0)
+                       for t in SEGMENT_TOKENS], np.int64)
 
 #: Reasons an agent gets no description (index = code).
 REASONS = ("described", "too_short", "not_at_t0", "static", "oscillating", "no_tokens")
