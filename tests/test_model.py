@@ -698,3 +698,12 @@ def test_description_dropout_feeds_the_empty_description(batch):
     assert bool((lo.output.token_ids[am] != VOCAB.pad_id).any())
     with pytest.raises(ValueError, match="description_dropout"):
         tiny_config("ours", teacher_forcing=0.5, description_dropout=0.6)
+
+
+def test_teacher_forcing_and_description_dropout_may_sum_to_one():
+    """0.9 + 0.1 splits every draw (1 - 0.9 < 0.1 in binary floating point, which must not
+    count against it); anything clearly above one is refused."""
+    cfg = tiny_config("ours", teacher_forcing=0.9, description_dropout=0.1)
+    assert cfg.teacher_forcing + cfg.description_dropout == pytest.approx(1.0)
+    with pytest.raises(ValueError, match="teacher_forcing 0.9"):
+        tiny_config("ours", teacher_forcing=0.9, description_dropout=0.11)

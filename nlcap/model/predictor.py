@@ -189,9 +189,13 @@ class NlcapConfig(PretrainedConfig):
             raise ValueError(f"dropout must be in [0, 1), got {self.dropout}")
         if not 0.0 <= self.teacher_forcing <= 1.0:
             raise ValueError(f"teacher_forcing must be in [0, 1], got {self.teacher_forcing}")
-        if not 0.0 <= self.description_dropout <= 1.0 - self.teacher_forcing:
+        # the sum, with a rounding margin: 0.9 + 0.1 is a valid split of the draws although
+        # 1 - 0.9 < 0.1 in binary floating point
+        if not (0.0 <= self.description_dropout
+                and self.teacher_forcing + self.description_dropout <= 1.0 + 1e-9):
             raise ValueError(f"description_dropout must be in [0, 1 - teacher_forcing], got "
-                             f"{self.description_dropout}")
+                             f"{self.description_dropout} with teacher_forcing "
+                             f"{self.teacher_forcing}")
         if self.gumbel_temperature <= 0:
             raise ValueError(f"gumbel_temperature must be positive, got {self.gumbel_temperature}")
 
