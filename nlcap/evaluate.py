@@ -12,7 +12,15 @@ over agents with a reference): ``token_recall`` of the most likely sentence, and
 ``token_recall@N`` of the best of the N sampled sentences per agent (the min-of-N convention
 applied to words), each beside its precision (``token_precision``; over all N samples,
 ``token_precision_sampled``), since recall alone rewards long sentences. The labeller's own
-ceiling on these is measured by ``bench/recall_ceiling.py``. See :mod:`nlcap.metrics`.
+ceiling on these is measured by ``bench/recall_ceiling.py``.
+
+Where the dataset has reference descriptions, the agents that have one are also scored on
+their own (``described_agents``, ``minADE@3s_described`` / ``minFDE@3s_described``, for
+every model, so rows compare on the same agents), and a language model is decoded twice
+more for them: from its reference description (``..._reference_words``: what the words
+are worth to the decoder when the generator says them right; per word as well,
+``per_token_minFDE@3s_reference_words``) and from the empty one (``..._empty_words``);
+the other agents keep sampled sentences. See :mod:`nlcap.metrics`.
 """
 
 from __future__ import annotations
@@ -68,12 +76,16 @@ def evaluate(ds: SceneDataset, model=None, *, split: str = "test", seed: int = 0
         tokens = TokenSource(ds, v, m, bcfg.max_agents, captions)
     cache = ArrayCache(ds, idx, bcfg, tokens)
     g = torch.Generator().manual_seed(seed)
+    # the passes that condition on the reference words draw from their own stream, so the
+    # other metrics stay what they are without them
+    g_ref = torch.Generator().manual_seed(seed + 1_000_003)
     rng = np.random.default_rng(seed)
     if model is not None:
         model.eval()
     per: dict[str, list] = {k: [] for k in ("ade1i", "fde1i", "ade3i", "fde3i", "ade1a", "fde1a",
                                             "ade3a", "fde3a", "ent", "ent_paper", "ent_pad", "ent_joint",
-                                            "nll")}
+                                            "nll", "ade3_desc", "fde3_desc", "ade3_ref", "fde3_ref",
+                                            "ade3_empty", "fde3_empty", "fde3_ref_all")}
     gen_words: list[list[str]] = []
     gen_samples: list[list[list[str]]] = []
     ref_words: list[list[str]] = []
@@ -110,6 +122,25 @@ def evaluate(ds: SceneDataset, model=None, *, split: str = "test", seed: int = 0
             per["ent_pad"].append(e_pad[am])
             # the N joint samples, each decoded from its own sampled sentence
             per["ent_joint"].append(M.sample_entropy(pred, hz["3s"], entropy_mode)[am])
+        described = None if b.tokens is None else b.has_tokens.numpy() & am
+        if described is not None:
+            ade, fde = M.min_ade_fde(pred, fut, fv, hz["3s"])
+            per["ade3_desc"].append(ade[described])
+            per["fde3_desc"].append(fde[described])
+        if lang and described is not None:
+            # the words' worth: the decoder reads each described agent's reference
+            # description (an oracle generator), or the empty one, instead of its samples
+            fde_ref = np.full(am.shape, np.nan)
+            if described.any():
+                for key, words in (("ref", b.tokens), ("empty", torch.zeros_like(b.tokens))):
+                    o = model(b, n_samples, generator=g_ref, descriptions=words,
+                              description_mask=b.has_tokens)
+                    ade, fde = M.min_ade_fde(o.trajectories.numpy(), fut, fv, hz["3s"])
+                    per[f"ade3_{key}"].append(ade[described])
+                    per[f"fde3_{key}"].append(fde[described])
+                    if key == "ref":
+                        fde_ref = np.where(described, fde, np.nan)
+            per["fde3_ref_all"].append(fde_ref[am])  # aligned with ref_for_agent
         if sel_pred.shape[2] >= 2:
             per["ent"].append(M.sample_entropy(sel_pred, hz["3s"], entropy_mode)[am])
             per["ent_paper"].append(M.sample_entropy(sel_pred, hz["3s"], "paper", rng)[am])
@@ -165,10 +196,22 @@ def evaluate(ds: SceneDataset, model=None, *, split: str = "test", seed: int = 0
                               [[" ".join(r) for r in rs] for rs in ref_all])
             res["bleu"], res["bleu_signature"] = b["bleu"], b["signature"]
             res["content_word_recall"] = M.content_word_recall(gen_words, ref_all)[0]
+    if cat["fde3_desc"].size:
+        # the agents with a reference description only, so that rows compare on them
+        res["described_agents"] = int(np.isfinite(cat["fde3_desc"]).sum())
+        for key, name in (("desc", "described"), ("ref", "reference_words"),
+                          ("empty", "empty_words")):
+            if cat[f"fde3_{key}"].size:
+                res[f"minADE@3s_{name}"] = M.nanmean_count(cat[f"ade3_{key}"])[0]
+                res[f"minFDE@3s_{name}"] = M.nanmean_count(cat[f"fde3_{key}"])[0]
     if tokens is not None and ref_for_agent:
         bd = M.per_token_breakdown(
             cat["fde3i"], [[w for w in r if w.lower() not in M.STOPWORDS] for r in ref_for_agent])
         res["per_token_minFDE@3s"] = bd
+        if cat["fde3_ref_all"].size:
+            res["per_token_minFDE@3s_reference_words"] = M.per_token_breakdown(
+                cat["fde3_ref_all"],
+                [[w for w in r if w.lower() not in M.STOPWORDS] for r in ref_for_agent])
     return res
 
 

@@ -168,3 +168,37 @@ def test_table_rows_trained_in_parallel_match_one_trained_here(tiny, tmp_path, c
                       seed=0, max_train_scenes=400, progress=False))
     here = evaluate_run(str(tmp_path / "lstm"), load_scenes(tiny), seed=0)
     assert rows[1] == here
+
+
+def test_evaluation_scores_the_described_agents_with_their_reference_words(tiny, tmp_path):
+    """With reference descriptions, the described agents are scored on their own, and a
+    language model also from its reference and the empty description; those extra passes
+    draw from their own random stream, so every other metric is what it is without them."""
+    import shutil
+
+    from nlcap.cli import main
+
+    described = tmp_path / "described"
+    shutil.copytree(tiny, described)
+    assert main(["annotate", str(described)]) == 0
+    train(_cfg(described, tmp_path / "ours", decoder="ours", epochs=1))
+    with_refs = evaluate_run(str(tmp_path / "ours"), load_scenes(described), split="all")
+    without = evaluate_run(str(tmp_path / "ours"), load_scenes(tiny), split="all")
+    for k in ("minFDE@3s", "minADE@1s", "entropy", "info_gain_bits", "entropy_joint"):
+        assert with_refs[k] == without[k], k
+    assert "described_agents" not in without and "minFDE@3s_reference_words" not in without
+    assert 0 < with_refs["described_agents"] <= with_refs["agents"]
+    keys = [f"min{m}@3s_{w}" for m in ("ADE", "FDE")
+            for w in ("described", "reference_words", "empty_words")]
+    assert all(np.isfinite(with_refs[k]) for k in keys)
+    by_word, by_word_ref = (with_refs["per_token_minFDE@3s"],
+                            with_refs["per_token_minFDE@3s_reference_words"])
+    assert by_word_ref and set(by_word_ref) == set(by_word)
+    assert all(by_word_ref[w]["count"] == by_word[w]["count"] for w in by_word)
+    # the words reach the decoder: reading the references is not reading nothing
+    assert with_refs["minFDE@3s_reference_words"] != with_refs["minFDE@3s_empty_words"]
+    # a model without language (here constant velocity) is scored on the same agents,
+    # with no word passes
+    plain = evaluate(load_scenes(described), None, split="all")
+    assert plain["described_agents"] == with_refs["described_agents"]
+    assert np.isfinite(plain["minFDE@3s_described"]) and "minFDE@3s_empty_words" not in plain
