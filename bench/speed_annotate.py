@@ -10,6 +10,10 @@ run long enough). Figures, in trajectories (agents) per second:
 ``annotate_trajectories_per_s_1core``   the same in one process (wall clock)
 ``annotate_trajectories_per_cpu_s``     the same per second of this process's CPU time (stable
                                         on a busy shared machine, where wall clock is not)
+``annotate_workers_trajectories_per_cpu_s``  ``workers`` processes, per second of their CPU time
+                                        together (this process and its forked workers): below
+                                        the 1-process figure by what forking costs (page
+                                        faults, smaller chunks in the workers, the pool)
 ``annotate_nomap_trajectories_per_s``   the same scenes without lanes (no lane tokens), 1 core
 ``annotate_nomap_trajectories_per_cpu_s``  the same per CPU second
 ``annotate_load_scenes_per_s``          reading scenes back from the Arrow dataset (for
@@ -38,6 +42,16 @@ def _best(fn, repeats: int, clock=time.perf_counter) -> float:
     return best
 
 
+def _cpu_all() -> float:
+    """CPU seconds of this process and of its children that have ended (the forked workers:
+    the pool joins them before ``describe`` returns)."""
+    import resource  # POSIX only (the forked workers are too)
+
+    a = resource.getrusage(resource.RUSAGE_SELF)
+    b = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return a.ru_utime + a.ru_stime + b.ru_utime + b.ru_stime
+
+
 def run(quick: bool) -> dict[str, float]:
     from nlcap.annotation import synthetic as syn
     from nlcap.data import load_scenes, write_scenes
@@ -56,6 +70,8 @@ def run(quick: bool) -> dict[str, float]:
     nomap = [s.replace(lanes=()) for s in batch]
     tn = _best(lambda: syn.describe(nomap, cfg), 3)
     c1 = _best(lambda: syn.describe(batch, cfg), 3, time.process_time)
+    cw = _best(lambda: syn.describe(batch, cfg, workers=workers), 3, _cpu_all) \
+        if workers > 1 else c1
     cn = _best(lambda: syn.describe(nomap, cfg), 3, time.process_time)
     with tempfile.TemporaryDirectory() as d:
         write_scenes(scenes, Path(d) / "ds")
@@ -65,6 +81,7 @@ def run(quick: bool) -> dict[str, float]:
         "annotate_trajectories_per_s": round(agents / tw, 1),
         "annotate_trajectories_per_s_1core": round(agents / t1, 1),
         "annotate_trajectories_per_cpu_s": round(agents / c1, 1),
+        "annotate_workers_trajectories_per_cpu_s": round(agents / cw, 1),
         "annotate_nomap_trajectories_per_s": round(agents / tn, 1),
         "annotate_nomap_trajectories_per_cpu_s": round(agents / cn, 1),
         "annotate_load_scenes_per_s": round(len(scenes) / tl, 1),

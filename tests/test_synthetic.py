@@ -192,6 +192,35 @@ def test_successor_lanes_are_lane_keep():
 
 
 # ------------------------------------------------------------------------ interactions
+def test_lane_graph_resolves_ids_within_the_lanes_own_scene():
+    """Links resolve through the lane's own scene: an id another scene holds does not
+    resolve, an id repeated within a scene resolves to its last lane there, unknown ids and
+    None give -1; successors keep their order (the chunk-wide id table behind it)."""
+    import itertools
+
+    c = np.array([[0.0, 0.0], [1.0, 0.0]])
+
+    class _S:
+        def __init__(self, lanes):
+            self.lanes = tuple(lanes)
+
+    s0 = _S([Lane("a", c, successors=("b", "zz", "a"), left_neighbor="b"),
+             Lane("b", c, predecessors=("a",), right_neighbor="q"),
+             Lane("b", c, successors=("c",))])  # "b" twice: the last one (index 2)
+    s1 = _S([Lane("c", c, successors=("b", "a"), left_neighbor=None, right_neighbor="c")])
+    scenes = [s0, s1]
+    nl = np.array([3, 1])
+    lanes = list(itertools.chain.from_iterable(s.lanes for s in scenes))
+    g = syn._LaneGraph(scenes, lanes, np.repeat(np.arange(2), nl), nl)
+    succ = g.links("successors", np.arange(4))
+    assert succ[0][succ[0] >= 0].tolist() == [2, 0]  # "b" -> last "b"; "zz" unknown
+    assert (succ[2] < 0).all()  # "c" lives in the other scene
+    assert (succ[3] < 0).all()  # "b", "a" are not in scene 1
+    pred = g.links("predecessors", np.array([1]))
+    assert pred[0][pred[0] >= 0].tolist() == [0]
+    assert g.sides(np.arange(4)).tolist() == [[2, -1], [-1, -1], [-1, -1], [-1, 3]]
+
+
 def test_follower_behind_leader():
     follower = line(10.0)
     leader = line(10.0) + np.array([15.0, 0.0])

@@ -311,7 +311,12 @@ def describe(scenes: Sequence[Scene] | Iterable[Scene], config: SyntheticConfig 
 _FORK_STATE: tuple | None = None  # what forked workers read (set only around a pool)
 
 
-_FORK_SUBCHUNK = 128  # scenes per chunk inside a forked worker
+#: most scenes per chunk inside a forked worker. 128 had been chosen for fewer first-touch
+#: page faults (11k instead of 15.6k per 512-scene part); the smaller chunks cost more (about
+#: 8% per scene: per-chunk overheads) than those faults save: with the default 512 the
+#: workers and this process take about as long for equal shares (3-7% more trajectories per
+#: CPU second of both processes on the bench's scenes)
+_FORK_SUBCHUNK = 512
 
 
 def _label_part(scenes, part: list[int], cfg: SyntheticConfig, seed: int, want: bool,
@@ -331,9 +336,9 @@ def _label_part(scenes, part: list[int], cfg: SyntheticConfig, seed: int, want: 
 
 
 def _fork_job(part: list[int]):
-    """One share, in a forked worker: in small chunks, so that the temporaries of the first
-    are reused by the next (a fresh process pays a page fault for every page it touches
-    first)."""
+    """One share, in a forked worker, in chunks of at most ``_FORK_SUBCHUNK`` scenes (a forked
+    process pays a page fault for every page it writes first: its working set is one
+    chunk's temporaries, reused by the next chunk)."""
     scenes, cfg, seed, want = _FORK_STATE  # type: ignore[misc]
     return _label_part(scenes, part, cfg, seed, want, min(cfg.chunk_scenes, _FORK_SUBCHUNK))
 
@@ -434,18 +439,35 @@ def _wmean_std(x: np.ndarray, ok: np.ndarray, w: int, edge: int | None = None):
     need_b = np.where(steps - w >= 0, w, edge)[None, :]
     need_a = np.where(steps + w <= t, w, edge)[None, :]
 
-    def stats(a, b, need):
-        s1 = c1[:, b] - c1[:, a]
-        s2 = c2[:, b] - c2[:, a]
-        cnt = cb[:, b] - cb[:, a]
+    def stats(before, need):
+        a, b = (lo_c, steps) if before else (steps, hi_c)  # the windows' ends per step
+        # c[:, b] - c[:, a] by slices, without gathers
+        s1, s2, cnt = (_win_diff(c, w, before) for c in (c1, c2, cb))
         span = (b - a)[None, :]
         m = s1 / np.maximum(cnt, 1)
         var = np.maximum(s2 / np.maximum(cnt, 1) - m * m, 0.0)
         return m, np.sqrt(var), (cnt == span) & (cnt >= need)
 
-    mb, sb, okb = stats(lo_c, steps, need_b)
-    ma, sa, oka = stats(steps, hi_c, need_a)
+    mb, sb, okb = stats(True, need_b)
+    ma, sa, oka = stats(False, need_a)
     return mb, sb, ma, sa, okb & oka
+
+
+def _win_diff(c: np.ndarray, w: int, before: bool) -> np.ndarray:
+    """``c[:, b] - c[:, a]`` for prefix sums ``c [n, t + 1]`` and each step's window: the
+    ``w`` steps before it (``a = max(s - w, 0), b = s``) or from it (``a = s,
+    b = min(s + w, t)``); the same subtractions, on slices."""
+    t = c.shape[1] - 1
+    out = np.empty((c.shape[0], t), c.dtype)
+    if before:
+        k = min(w, t)  # steps whose window starts at 0
+        np.subtract(c[:, :k], c[:, :1], out=out[:, :k])
+        np.subtract(c[:, k:t], c[:, :t - k], out=out[:, k:])
+    else:
+        k = max(min(t - w + 1, t), 0)  # steps whose window ends inside (s + w <= t)
+        np.subtract(c[:, w:w + k], c[:, :k], out=out[:, :k])
+        np.subtract(c[:, t:t + 1], c[:, k:t], out=out[:, k:])
+    return out
 
 
 def _window_label(x, ok, w, thr, std_max, pos_code, neg_code, edge=None):
@@ -575,11 +597,16 @@ def _point_seg(px, py, ax, ay, bx, by, want_side=True):
 
 
 def _point_dist_rows(px: np.ndarray, py: np.ndarray, ax: np.ndarray, ay: np.ndarray,
-                     bx: np.ndarray, by: np.ndarray, rows: int = 2048) -> np.ndarray:
+                     bx: np.ndarray, by: np.ndarray, rows: int = 1024,
+                     take: np.ndarray | None = None, valid: np.ndarray | None = None,
+                     fill: float = 0.0) -> np.ndarray:
     """:func:`_point_seg`'s distance (bit for bit: the same float32 operations in the same
     order) of points ``px, py [P, T]`` to one segment per row (``ax ... by [P]``), in row
-    blocks with reused buffers."""
-    P, T = px.shape
+    blocks with reused buffers. With ``take [P]``, row ``r``'s points are ``px[take[r]]``
+    (gathered a block at a time: no ``[P, T]`` copies of the points); with ``valid`` (rows
+    as ``px``), steps where it is false get ``fill``."""
+    P = len(ax)
+    T = px.shape[1]
     out = np.empty((P, T), np.result_type(px, ax))
     ex_all = bx - ax
     ey_all = by - ay
@@ -588,8 +615,15 @@ def _point_dist_rows(px: np.ndarray, py: np.ndarray, ax: np.ndarray, ay: np.ndar
     for r0 in range(0, P, rows):
         r1 = min(P, r0 + rows)
         ex, ey = ex_all[r0:r1, None], ey_all[r0:r1, None]
-        qx = px[r0:r1] - ax[r0:r1, None]
-        qy = py[r0:r1] - ay[r0:r1, None]
+        if take is None:
+            qx = px[r0:r1] - ax[r0:r1, None]
+            qy = py[r0:r1] - ay[r0:r1, None]
+        else:
+            rr = take[r0:r1]
+            qx = px[rr]
+            qx -= ax[r0:r1, None]
+            qy = py[rr]
+            qy -= ay[r0:r1, None]
         u = qx * ex
         t = qy * ey
         u += t
@@ -604,6 +638,8 @@ def _point_dist_rows(px: np.ndarray, py: np.ndarray, ax: np.ndarray, ay: np.ndar
         o = out[r0:r1]
         np.add(qx, qy, out=o)
         np.sqrt(o, out=o)
+        if valid is not None:
+            o[~(valid[r0:r1] if take is None else valid[rr])] = fill
     return out
 
 
@@ -896,7 +932,13 @@ def _lanes(ch: _Chunk, cfg: SyntheticConfig, elig: np.ndarray, heading: np.ndarr
     cls = list(map(operator.attrgetter("centerline"), lanes))
     is_int = np.fromiter(map(operator.attrgetter("is_intersection"), lanes), bool, L)
     npts = np.fromiter(map(len, cls), np.int64, L)
-    pts = np.concatenate(cls).astype(np.float64)
+    try:  # Lane keeps centerlines C-contiguous float32: their bytes joined are the points
+        pts = np.frombuffer(b"".join(cls), np.float32)
+    except (BufferError, TypeError):
+        pts = None
+    if pts is None or len(pts) != 2 * int(npts.sum()):
+        pts = np.concatenate(cls)
+    pts = pts.reshape(-1, 2).astype(np.float64)
     pt_lane = np.repeat(np.arange(len(lanes)), npts)
     pts = (pts - ch.origin[lane_scene[pt_lane]]).astype(np.float32)
     last_pt = np.cumsum(npts) - 1
@@ -936,8 +978,8 @@ def _lanes(ch: _Chunk, cfg: SyntheticConfig, elig: np.ndarray, heading: np.ndarr
     Px = np.where(V, P[..., 0], 0)
     Py = np.where(V, P[..., 1], 0)
     sar, sbr = sa[ri], sb[ri]
-    dd = _point_dist_rows(Px[li], Py[li], sar[:, 0], sar[:, 1], sbr[:, 0], sbr[:, 1])
-    dd[~V[li]] = big
+    dd = _point_dist_rows(Px, Py, sar[:, 0], sar[:, 1], sbr[:, 0], sbr[:, 1], take=li,
+                          valid=V, fill=big)
     # reduce over the segments of each (agent, lane); pairs are sorted by agent, then segment
     gl = seg_lane[ri]
     newg = np.concatenate([[True], (li[1:] != li[:-1]) | (gl[1:] != gl[:-1])])
@@ -952,7 +994,8 @@ def _lanes(ch: _Chunk, cfg: SyntheticConfig, elig: np.ndarray, heading: np.ndarr
     gnol = np.nonzero(~links[seg_scene[ri[gstart]]])[0]
     if len(gnol):
         gs = gsize[gnol]
-        pr = np.repeat(gstart[gnol], gs) + np.arange(int(gs.sum())) - np.repeat(np.cumsum(gs) - gs, gs)
+        pr = (np.repeat(gstart[gnol], gs) + np.arange(int(gs.sum()))
+              - np.repeat(np.cumsum(gs) - gs, gs))
         ex = sbr[pr, 0][:, None] - sar[pr, 0][:, None]
         ey = sbr[pr, 1][:, None] - sar[pr, 1][:, None]
         qx = Px[li[pr]] - sar[pr, 0][:, None]
@@ -1203,25 +1246,34 @@ class _LaneGraph:
     def __init__(self, scenes, lanes, lane_scene: np.ndarray, n_lanes: np.ndarray):
         self.scenes, self.lanes = scenes, lanes
         self.lane_scene = lane_scene
-        self.off = np.concatenate([[0], np.cumsum(n_lanes)]).tolist()
-        self.id_maps: dict[int, dict[str, int]] = {}
+        self._code_of: dict[str, int] | None = None
         L = len(lanes)
         self._links = {k: np.full((L, 1), -1, np.int64) for k in self.KINDS}
         self._have = {k: np.zeros(L, bool) for k in self.KINDS + ("sides",)}
         self._sides = np.full((L, 2), -1, np.int64)
 
     def _resolve(self, owners: np.ndarray, ids: list) -> np.ndarray:
-        """Chunk lane index of each id in its owner lane's scene (-1: not there / None)."""
-        sc = self.lane_scene[owners]
-        maps = self.id_maps
-        new = [si for si in np.unique(sc).tolist() if si not in maps]
-        if new:
-            lanes, off = self.lanes, self.off
-            for si in new:  # per scene: lane id -> chunk index (a repeated id: the last)
-                maps[si] = dict(zip([ln.id for ln in lanes[off[si]: off[si + 1]]],
-                                    range(off[si], off[si + 1])))
-        return np.fromiter((-1 if x is None else maps[si].get(x, -1)
-                            for si, x in zip(sc.tolist(), ids)), np.int64, len(ids))
+        """Chunk lane index of each id in its owner lane's scene (-1: not there / None).
+
+        One dict codes every distinct id of the chunk (built on first use); a lane is then
+        the key ``scene * (L + 1) + code``, searched in the sorted keys of the chunk's lanes
+        (for an id repeated within a scene, the key holds the scene's last lane of it)."""
+        n = len(ids)
+        if self._code_of is None:
+            L = len(self.lanes)
+            code_of: dict[str, int] = {}
+            code = np.fromiter(map(code_of.setdefault, map(operator.attrgetter("id"), self.lanes),
+                                   itertools.count()), np.int64, L)
+            key = self.lane_scene * np.int64(L + 1) + code
+            ukey, first = np.unique(key[::-1], return_index=True)  # first of reversed: last
+            self._code_of, self._keys, self._key_lane = code_of, ukey, (L - 1) - first
+        if n == 0 or not len(self._keys):
+            return np.full(n, -1, np.int64)
+        # ids are str (Lane makes them so): None is never a key and resolves to -1
+        c = np.fromiter(map(self._code_of.get, ids, itertools.repeat(-1)), np.int64, n)
+        q = self.lane_scene[owners] * np.int64(len(self.lanes) + 1) + c
+        pos = np.minimum(np.searchsorted(self._keys, q), len(self._keys) - 1)
+        return np.where((c >= 0) & (self._keys[pos] == q), self._key_lane[pos], -1)
 
     def links(self, kind: str, gs: np.ndarray) -> np.ndarray:
         """``[len(gs), D]`` successors / predecessors of lanes ``gs`` (padded with -1)."""
