@@ -5,7 +5,8 @@ language, and times the whole evaluation of a paper-sized ``ours`` model (synthe
 vocabulary, untrained weights: the same work as a trained one) over every scene: the N = 6
 samples, the most likely sentence, the conditioned and the all-``<pad>`` samples, both min
 conventions, KDE entropy (both modes), KDE NLL, token recall and precision, the per-token
-breakdown. One torch thread (the CLI's default).
+breakdown, and the described agents decoded from their reference and from the empty
+description. One torch thread (the CLI's default).
 
 - ``evaluate_agents_per_s``: evaluated agents per second of wall clock;
 - ``evaluate_s_per_10k_agents``: the same as seconds for 10,000 agents (goal: under 60);

@@ -57,10 +57,14 @@ class TrainConfig:
     tau_start: float = 1.0
     tau_end: float = 0.5
     # Probability that a described agent's decoder reads its reference description instead
-    # of a sample, per training batch. The paper uses 0; without it, words whose meanings
-    # mirror each other (TurnLeft / TurnRight) can be learned swapped, since both mappings
-    # give the same min-of-N loss (see tests/test_model.py). 0.25 learned the right one.
-    teacher_forcing: float = 0.25
+    # of a sample, per training batch (with description_dropout, at most 1). The paper uses
+    # 0. Without it, words whose meanings mirror each other (TurnLeft / TurnRight) can be
+    # learned swapped, since both mappings give the same min-of-N loss (tests/test_model.py;
+    # 0.25 learned the right one); and at 0.25 the decoder learned to all but ignore the
+    # words (its minFDE@3s from the reference words was within 1% of that from none, on
+    # 20.8k SUMO windows). At 0.9 it reads them, and ``ours`` had the lowest validation
+    # min-ADE of 0.25 / 0.6 / 0.9 (README, "Teacher forcing").
+    teacher_forcing: float = 0.9
     # Probability that an agent's decoder reads the empty description (per batch): the empty
     # description learns to mean "no words", which information gain compares against.
     description_dropout: float = 0.1
