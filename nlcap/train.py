@@ -327,6 +327,30 @@ def _atomic_dir(final: Path, write) -> None:
     shutil.rmtree(old, ignore_errors=True)
 
 
+#: settings a resumed run may change: where it runs and logs, how long, and where its data
+#: lies (the same data may have moved)
+RESUME_MAY_CHANGE = frozenset({"out", "epochs", "progress", "log_every", "device", "data",
+                               "val_data"})
+
+
+def check_resume_settings(cfg: TrainConfig, saved_file: Path) -> None:
+    """Refuse to resume a run with settings other than those it was started with (saved in
+    its ``train_config.json``), except :data:`RESUME_MAY_CHANGE`: the continued run would
+    silently train differently from what its folder records, e.g. after a default changed
+    between versions. Settings newer than the saved file (absent from it) are not checked."""
+    if not saved_file.exists():
+        return
+    saved = json.loads(saved_file.read_text())
+    now = json.loads(json.dumps(asdict(cfg), default=str))  # tuples as lists, like the file
+    diff = {k: (saved[k], now[k]) for k in saved
+            if k in now and k not in RESUME_MAY_CHANGE and saved[k] != now[k]}
+    if diff:
+        said = ", ".join(f"{k}: saved {a!r}, now {b!r}" for k, (a, b) in sorted(diff.items()))
+        raise ValueError(f"{saved_file.parent}: --resume with settings other than the run's "
+                         f"({said}); pass the saved ones (e.g. in a --config YAML file) to "
+                         "continue it")
+
+
 def train(cfg: TrainConfig, resume: bool = False) -> dict[str, Any]:
     """Train one model; returns the final trainer state (history of losses per epoch)."""
     cfg.validate()
@@ -335,6 +359,8 @@ def train(cfg: TrainConfig, resume: bool = False) -> dict[str, Any]:
     state_json = out / "trainer_state.json"
     if out.exists() and any(out.iterdir()) and not resume:
         raise FileExistsError(f"{out} already holds a run (pass --resume to continue it)")
+    if resume and state_json.exists():
+        check_resume_settings(cfg, out / "train_config.json")
     torch.manual_seed(cfg.seed)
     ds = load_scenes(cfg.data)
     vocab, emb = build_vocab(cfg)

@@ -202,3 +202,15 @@ def test_evaluation_scores_the_described_agents_with_their_reference_words(tiny,
     plain = evaluate(load_scenes(described), None, split="all")
     assert plain["described_agents"] == with_refs["described_agents"]
     assert np.isfinite(plain["minFDE@3s_described"]) and "minFDE@3s_empty_words" not in plain
+
+
+def test_resume_refuses_other_settings(tiny, tmp_path):
+    """A resumed run keeps the settings its folder records: another teacher forcing (as after
+    a default changed) is refused, naming it; more epochs and another place are allowed."""
+    train(_cfg(tiny, tmp_path / "a", epochs=1, decoder="ours", teacher_forcing=0.25))
+    with pytest.raises(ValueError, match=r"teacher_forcing: saved 0.25, now 0.9"):
+        train(_cfg(tiny, tmp_path / "a", epochs=2, decoder="ours", teacher_forcing=0.9),
+              resume=True)
+    state = train(_cfg(tiny, tmp_path / "a", epochs=2, decoder="ours", teacher_forcing=0.25,
+                       progress=False, log_every=5), resume=True)
+    assert state["epoch"] == 2
