@@ -109,6 +109,8 @@ def evaluate(ds: SceneDataset, model=None, *, split: str = "test", seed: int = 0
                 ade, fde = M.min_ade_fde(pred, fut, fv, h, conv)
                 per[f"ade{tag}{c}"].append(ade[am])
                 per[f"fde{tag}{c}"].append(fde[am])
+                if tag == "3" and c == "i":
+                    ade3, fde3 = ade, fde  # the described agents' figures below
         sel_pred = pred
         greedy_ids = None
         if lang:
@@ -124,9 +126,8 @@ def evaluate(ds: SceneDataset, model=None, *, split: str = "test", seed: int = 0
             per["ent_joint"].append(M.sample_entropy(pred, hz["3s"], entropy_mode)[am])
         described = None if b.tokens is None else b.has_tokens.numpy() & am
         if described is not None:
-            ade, fde = M.min_ade_fde(pred, fut, fv, hz["3s"])
-            per["ade3_desc"].append(ade[described])
-            per["fde3_desc"].append(fde[described])
+            per["ade3_desc"].append(ade3[described])
+            per["fde3_desc"].append(fde3[described])
         if lang and described is not None:
             # the words' worth: the decoder reads each described agent's reference
             # description (an oracle generator), or the empty one, instead of its samples
