@@ -52,8 +52,12 @@ def constant_velocity(batch) -> np.ndarray:
 @torch.no_grad()
 def evaluate(ds: SceneDataset, model=None, *, split: str = "test", seed: int = 0,
              n_samples: int = 6, captions: str | None = None, max_scenes: int | None = None,
-             entropy_mode: str = "kde") -> dict[str, Any]:
-    """Metrics of ``model`` (None: constant velocity) on ``split`` of ``ds``."""
+             entropy_mode: str = "kde", noise_scale: float = 1.0) -> dict[str, Any]:
+    """Metrics of ``model`` (None: constant velocity) on ``split`` of ``ds``.
+
+    ``noise_scale`` multiplies the model's latent noise in every pass (see
+    :meth:`NlcapModel.forward`); 1 evaluates the model as trained.
+    """
     from .data import BatchConfig
 
     idx = split_indices(ds)[split] if split != "all" else list(range(len(ds)))
@@ -61,6 +65,8 @@ def evaluate(ds: SceneDataset, model=None, *, split: str = "test", seed: int = 0
         idx = idx[:max_scenes]
     if not idx:
         raise ValueError(f"{ds.path}: no scenes in split {split!r}")
+    if model is None and noise_scale != 1.0:
+        raise ValueError("constant velocity has no latent noise to scale")
     info = ds.info()
     hz = horizons(float(info["dt"]), int(info["n_future"]))
     lang = model is not None and model.config.uses_language
@@ -101,7 +107,7 @@ def evaluate(ds: SceneDataset, model=None, *, split: str = "test", seed: int = 0
         if model is None:
             pred = constant_velocity(b)
         else:
-            out = model(b, n_samples, generator=g)
+            out = model(b, n_samples, generator=g, noise_scale=noise_scale)
             pred = out.trajectories.numpy()
         sampled_ids = out.token_ids.numpy() if out is not None and lang else None
         for hname, h, tag in (("1s", hz["1s"], "1"), ("3s", hz["3s"], "3")):
@@ -114,10 +120,11 @@ def evaluate(ds: SceneDataset, model=None, *, split: str = "test", seed: int = 0
         sel_pred = pred
         greedy_ids = None
         if lang:
-            gr = model(b, 1, generator=g, greedy=True)
+            gr = model(b, 1, generator=g, greedy=True, noise_scale=noise_scale)
             greedy_ids = gr.token_ids[:, :, 0]  # [B, A, M]
-            cond = model(b, n_samples, generator=g, descriptions=greedy_ids)
-            pad = model(b, n_samples, generator=g,
+            cond = model(b, n_samples, generator=g, descriptions=greedy_ids,
+                         noise_scale=noise_scale)
+            pad = model(b, n_samples, generator=g, noise_scale=noise_scale,
                         descriptions=torch.zeros_like(greedy_ids))
             sel_pred = cond.trajectories.numpy()
             e_pad = M.sample_entropy(pad.trajectories.numpy(), hz["3s"], entropy_mode)
@@ -135,7 +142,7 @@ def evaluate(ds: SceneDataset, model=None, *, split: str = "test", seed: int = 0
             if described.any():
                 for key, words in (("ref", b.tokens), ("empty", torch.zeros_like(b.tokens))):
                     o = model(b, n_samples, generator=g_ref, descriptions=words,
-                              description_mask=b.has_tokens)
+                              description_mask=b.has_tokens, noise_scale=noise_scale)
                     ade, fde = M.min_ade_fde(o.trajectories.numpy(), fut, fv, hz["3s"])
                     per[f"ade3_{key}"].append(ade[described])
                     per[f"fde3_{key}"].append(fde[described])
@@ -168,6 +175,8 @@ def evaluate(ds: SceneDataset, model=None, *, split: str = "test", seed: int = 0
         "n_samples": 1 if model is None else n_samples, "convention": "independent",
         "horizon_steps": hz, "seed": seed,
     }
+    if model is not None:
+        res["noise_scale"] = float(noise_scale)
     for tag in ("1", "3"):
         for c, name in (("i", ""), ("a", "_argoverse")):
             res[f"minADE@{tag}s{name}"] = M.nanmean_count(cat[f"ade{tag}{c}"])[0]

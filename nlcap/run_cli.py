@@ -51,6 +51,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("-n", "--n-samples", type=int, default=6)
     p.add_argument("--entropy-mode", choices=["kde", "paper"], default="kde")
+    p.add_argument("--noise-scale", type=float, default=1.0,
+                   help="multiply the latent noise (1: the model as trained; 0: its mean); "
+                        "see bench/entropy_frontier.py")
     p.add_argument("--max-scenes", type=int)
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_evaluate)
@@ -115,7 +118,8 @@ def cmd_evaluate(a: argparse.Namespace) -> int:
     _quiet_transformers()
     ds = open_dataset(a.data)
     kw = dict(split=a.split, seed=a.seed, n_samples=a.n_samples, captions=a.captions,
-              max_scenes=a.max_scenes, entropy_mode=a.entropy_mode)
+              max_scenes=a.max_scenes, entropy_mode=a.entropy_mode,
+              noise_scale=a.noise_scale)
     try:
         res = evaluate(ds, None, **kw) if a.run == "cv" else evaluate_run(a.run, ds, **kw)
     except (ValueError, FileNotFoundError) as e:

@@ -64,6 +64,35 @@ def test_language_model_trains_and_evaluates(tiny, tmp_path):
     assert res["entropy_units"] == "nats"
     # determinism for a seed
     assert evaluate_run(str(tmp_path / "ours"), ds, split="all") == res
+    assert res["noise_scale"] == 1.0
+
+
+def test_noise_scale_shrinks_the_spread(tiny, tmp_path):
+    """The latent noise scale: 1 is the model as trained (the same figures), 0 its mean (a
+    plain decoder then draws N identical samples, the entropy at the KDE's floor), and less
+    noise gives less spread; a bad scale is refused."""
+    from nlcap.model import NlcapModel
+
+    train(_cfg(tiny, tmp_path / "lstm", epochs=1))
+    ds = load_scenes(tiny)
+    run = str(tmp_path / "lstm")
+    base = evaluate_run(run, ds, split="all")
+    assert evaluate_run(run, ds, split="all", noise_scale=1.0) == base
+    half = evaluate_run(run, ds, split="all", noise_scale=0.5)
+    zero = evaluate_run(run, ds, split="all", noise_scale=0.0)
+    assert zero["entropy"] < half["entropy"] < base["entropy"]
+    # N identical points: each one's density is the kernel's peak, 1 / (2 pi 0.01 m^2)
+    assert zero["entropy"] == pytest.approx(np.log(2 * np.pi * 0.01), abs=1e-4)
+    model = NlcapModel.from_pretrained(tmp_path / "lstm" / "checkpoint")
+    from nlcap.data import BatchConfig, collate
+
+    b = collate([ds[i] for i in range(4)], BatchConfig())
+    out = model(b, 6, noise_scale=0.0).trajectories
+    assert torch.allclose(out, out[:, :, :1].expand_as(out))
+    with pytest.raises(ValueError, match="noise_scale"):
+        model(b, 6, noise_scale=-1.0)
+    with pytest.raises(ValueError, match="constant velocity"):
+        evaluate(ds, None, split="all", noise_scale=0.5)
 
 
 def test_constant_velocity_is_exact_on_straight_lines():

@@ -498,7 +498,8 @@ class NlcapModel(PreTrainedModel):
                 descriptions: torch.Tensor | None = None,
                 description_mask: torch.Tensor | None = None,
                 generator: torch.Generator | None = None, greedy: bool = False,
-                reference_tokens: torch.Tensor | None = None) -> PredictorOutput:
+                reference_tokens: torch.Tensor | None = None,
+                noise_scale: float = 1.0) -> PredictorOutput:
         """Predict ``n_samples`` joint futures for every scene of ``batch``.
 
         ``descriptions [B, A, M']``: token ids the decoder conditions on instead of sampling
@@ -509,11 +510,17 @@ class NlcapModel(PreTrainedModel):
         of sampling one. ``reference_tokens [B, A, M']``: the reference descriptions; with an
         autoregressive generator, ``token_logits`` are then its teacher-forced logits (each
         slot reads the reference's previous token), as the caption loss needs.
+        ``noise_scale`` multiplies the latent noise (sentence generator and decoder alike; the
+        draw itself is unchanged, so the random stream is the same): 1 is the trained model,
+        0 its deterministic mean, values between trace how sample spread trades against
+        coverage (``bench/entropy_frontier.py``). The Gumbel noise of sampled words is kept.
         """
         c = self.config
         n = int(n_samples or c.n_samples)
         if n <= 0:
             raise ValueError(f"n_samples must be positive, got {n}")
+        if not (float(noise_scale) >= 0.0 and np.isfinite(noise_scale)):
+            raise ValueError(f"noise_scale must be a finite number >= 0, got {noise_scale!r}")
         agent_mask = batch.agent_mask.bool()
         b, a = agent_mask.shape
         if a > c.max_agents:
@@ -522,6 +529,8 @@ class NlcapModel(PreTrainedModel):
         dev = enc["h0"].device
         z = torch.randn((b, n, a, c.noise_dim), generator=generator, dtype=torch.float32,
                         device=dev)
+        if noise_scale != 1.0:
+            z = z * float(noise_scale)
         h0 = enc["h0"].unsqueeze(1).expand(b, n, a, enc["h0"].shape[-1])
         g = b * n
         gmask = agent_mask.unsqueeze(1).expand(b, n, a).reshape(g, a)
