@@ -57,8 +57,10 @@ class TrajectoryDiscriminator(nn.Module):
             z = x.new_zeros(x.shape[0], lstm.hidden_size)
             state = (z, z)
         h, c = state
-        for t in range(x.shape[1]):
-            h, c = torch.lstm_cell(x[:, t], (h, c), *w)
+        # unbind, not x[:, t]: the backward stacks the T step gradients once instead of
+        # summing T zero-padded copies of x (the same values)
+        for xt in x.unbind(1):
+            h, c = torch.lstm_cell(xt, (h, c), *w)
         return h, c
 
     def forward(self, past: torch.Tensor, past_valid: torch.Tensor, futures: torch.Tensor,
