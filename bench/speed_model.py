@@ -24,6 +24,18 @@ CPU time instead of the wall clock (less disturbed still).
   sampled / described inference with the language decoder's exact shortcuts switched off
   (``LanguageContext.fast = False``: every row re-encoded over all its tokens at every step
   with the plain LSTM, the model's definition), beside the figures above for the speed-up.
+- ``train_agents_per_s_ddp2``: the same generator step trained by two processes through
+  the trainer's DDP path (``torchrun --nproc_per_node 2 -m nlcap.train``: gloo,
+  ``DistributedDataParallel`` over the trainer's step module, one thread per process),
+  global batch 32 (16 scenes per rank, the paper's 32 per optimiser step); wall clock of a
+  step, between barriers, in agents of both ranks. ``train_agents_per_s_ddp2_rank32``: 32
+  scenes per rank (64 per optimiser step). ``train_agents_per_s_1proc_1thread`` is the one
+  process, one thread figure measured right before them, for the ratio (each rank is a
+  fresh process, so the two figures see the same machine within seconds). On a machine
+  whose two cores are busy with other work, two processes gain little or lose.
+  ``train_agents_per_cpu_s_ddp2`` / ``..._rank32``: agents per CPU second of both ranks
+  together (against ``train_agents_per_cpu_s_1thread``: what splitting the batch and
+  synchronising costs, the machine's load aside).
 - ``model_load_avg_1min``: the machine's 1-minute load average when the timings ended (on a
   shared machine every figure moves with it).
 - ``params_<variant>``: parameters that predict (the discriminator, which only trains,
@@ -82,6 +94,95 @@ def bench_scenes(n: int, seed: int = 0):
                          velocity=np.zeros_like(pos), valid=np.ones((4, tp + tf), bool),
                          lanes=tuple(lanes)))
     return out
+
+
+def _bench_batch(n_scenes: int, lo: int = 0, hi: int | None = None):
+    """The bench's training batch: scenes ``lo:hi`` of :func:`bench_scenes` (``n_scenes``)
+    with descriptions from :data:`MIX`, as :func:`run` builds them."""
+    from nlcap.data import collate
+    from nlcap.model import NlcapConfig
+    from nlcap.vocab.base import SyntheticVocabulary
+
+    vocab = SyntheticVocabulary()
+    scenes = bench_scenes(n_scenes)
+    rng = np.random.default_rng(1)
+    toks = [np.array([vocab.encode(MIX[rng.integers(len(MIX))], max_len=10) for _ in range(4)])
+            for _ in scenes]
+    cfg = NlcapConfig.for_vocabulary(vocab, "ours")
+    hi = n_scenes if hi is None else hi
+    return vocab, cfg, collate(scenes[lo:hi], cfg.batch_config(), toks[lo:hi])
+
+
+def _ddp_rank(per_rank: int, reps: int) -> None:
+    """One rank of :func:`train_ddp` (started by it as ``speed_model.py --ddp-rank``, with
+    the torchrun environment): the trainer's DDP set-up, timed generator steps; rank 0
+    prints the best step's seconds as JSON."""
+    import json
+
+    import torch
+
+    torch.set_num_threads(1)
+    from torch.nn.parallel import DistributedDataParallel as DDP
+
+    from nlcap.model import NlcapModel
+    from nlcap.train import _dist, _GenStep
+
+    rank, world = _dist()  # the trainer's own initialisation (gloo on CPU)
+    import torch.distributed as dist
+
+    vocab, cfg, batch = _bench_batch(per_rank * world, rank * per_rank, (rank + 1) * per_rank)
+    torch.manual_seed(0)
+    model = NlcapModel(cfg, vocab=vocab).train()
+    step_mod = DDP(_GenStep(model), find_unused_parameters=True)  # as nlcap.train does
+    opt = torch.optim.Adam(model.generator_parameters(), 1e-3)
+
+    def step():
+        loss = step_mod(batch, "gen")
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+
+    step()
+    best = best_cpu = float("inf")
+    for _ in range(reps):
+        dist.barrier()
+        t, c = time.perf_counter(), time.process_time()
+        step()
+        dist.barrier()
+        best = min(best, time.perf_counter() - t)
+        best_cpu = min(best_cpu, time.process_time() - c)
+    print(json.dumps({"step_s": best, "cpu_s": best_cpu}))
+    dist.destroy_process_group()
+
+
+def train_ddp(per_rank: int, reps: int, world: int = 2) -> tuple[float, float]:
+    """Agents per second of the generator step trained by ``world`` processes (see the
+    module docs, ``train_agents_per_s_ddp2``; each rank one thread, niced like the caller)
+    and agents per CPU second of all ranks together (each rank's best step)."""
+    import json
+    import socket
+    import subprocess
+    import sys
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    env = dict(os.environ, OMP_NUM_THREADS="1", MASTER_ADDR="127.0.0.1",
+               MASTER_PORT=str(port), WORLD_SIZE=str(world), LOCAL_WORLD_SIZE=str(world))
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    env["PYTHONPATH"] = os.pathsep.join([root, env.get("PYTHONPATH", "")]).rstrip(os.pathsep)
+    procs = [subprocess.Popen([sys.executable, os.path.abspath(__file__), "--ddp-rank",
+                               str(per_rank), str(reps)],
+                              env=dict(env, RANK=str(r), LOCAL_RANK=str(r)),
+                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+             for r in range(world)]
+    outs = [p.communicate() for p in procs]
+    for r, (p, (_, err)) in enumerate(zip(procs, outs)):
+        if p.returncode != 0:
+            raise RuntimeError(f"DDP bench rank {r} failed ({p.returncode}): {err.strip()[-2000:]}")
+    res = [json.loads(o.strip().splitlines()[-1]) for o, _ in outs]
+    agents = 4.0 * per_rank * world
+    return agents / res[0]["step_s"], agents / sum(r["cpu_s"] for r in res)
 
 
 def _best(fn, reps: int, clock=time.perf_counter) -> float:
@@ -167,6 +268,15 @@ def run(quick: bool) -> dict[str, float]:
             LanguageContext.fast = True
     finally:
         torch.set_num_threads(n)
+    # two processes (DDP) against one process on one thread, measured back to back
+    torch.set_num_threads(1)
+    try:
+        out["train_agents_per_s_1proc_1thread"] = agents(small) / train(m, small)
+    finally:
+        torch.set_num_threads(n)
+    out["train_agents_per_s_ddp2"], out["train_agents_per_cpu_s_ddp2"] = train_ddp(16, reps + 1)
+    out["train_agents_per_s_ddp2_rank32"], out["train_agents_per_cpu_s_ddp2_rank32"] = \
+        train_ddp(32, reps + 1)
     if hasattr(os, "getloadavg"):
         out["model_load_avg_1min"] = round(os.getloadavg()[0], 2)
     return out
@@ -176,4 +286,7 @@ if __name__ == "__main__":
     import json
     import sys
 
-    print(json.dumps(run("--quick" in sys.argv), indent=1, sort_keys=True))
+    if sys.argv[1:2] == ["--ddp-rank"]:
+        _ddp_rank(int(sys.argv[2]), int(sys.argv[3]))
+    else:
+        print(json.dumps(run("--quick" in sys.argv), indent=1, sort_keys=True))
