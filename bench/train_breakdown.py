@@ -14,6 +14,11 @@ one run, not figures of different runs.
 Run at two batch sizes it also says how much of the step is per-call overhead: if agents
 per second barely grow with the batch, the time goes into arithmetic that scales with the
 rows, not into launching many small operations.
+
+``--backward`` splits the backward by the forward part that recorded each autograd node
+(under the profiler: its ``sequence_nr`` links a backward node to the forward operation
+that made it), with the three costliest node types of each part. The profiler slows
+every operation, so read the shares, not the milliseconds.
 """
 
 from __future__ import annotations
@@ -100,6 +105,76 @@ def breakdown(batch_scenes: int, variant: str = "ours", steps: int = 5) -> dict[
     return out
 
 
+def backward_by_part(batch_scenes: int, variant: str = "ours", steps: int = 2
+                     ) -> dict[str, tuple[float, dict[str, float]]]:
+    """Backward milliseconds per step by forward part (see the module docs):
+    ``{part: (ms, {node type: ms})}``."""
+    import collections
+
+    import torch
+    from torch.profiler import ProfilerActivity, profile, record_function
+
+    from speed_model import _bench_batch
+
+    from nlcap.model import NlcapModel
+
+    vocab, cfg, batch = _bench_batch(batch_scenes)
+    cfg = type(cfg).for_vocabulary(vocab, variant)
+    torch.manual_seed(0)
+    model = NlcapModel(cfg, vocab=vocab).train()
+    parts = PARTS + (("decoder: context steps", "decoder.context", "step"),)
+    for label, path, meth in parts:
+        obj = model
+        for part in path.split("."):
+            obj = getattr(obj, part, None)
+        if obj is None:
+            continue
+        f = getattr(obj, meth)
+
+        def wrapper(*a, _f=f, _label=label, **k):
+            with record_function("part:" + _label):
+                return _f(*a, **k)
+
+        setattr(obj, meth, wrapper)  # instance attributes: the classes are untouched
+    opt = torch.optim.Adam(model.generator_parameters(), 1e-3)
+
+    def step():
+        lo = model.compute_losses(batch, 6)
+        opt.zero_grad()
+        lo.total.backward()
+        opt.step()
+
+    for _ in range(2):
+        step()
+    with profile(activities=[ProfilerActivity.CPU]) as prof:
+        for _ in range(steps):
+            step()
+    events = prof.events()
+
+    def part_of(e):  # the innermost part around a forward operation
+        while e is not None and not e.name.startswith("part:"):
+            e = e.cpu_parent
+        return e.name[5:] if e is not None else "forward other"
+
+    made = {}
+    for e in events:
+        if e.sequence_nr >= 0 and not e.name.startswith("autograd::"):
+            made.setdefault(e.sequence_nr, part_of(e))
+    total: collections.Counter = collections.Counter()
+    kinds: dict[str, collections.Counter] = collections.defaultdict(collections.Counter)
+    prefix = "autograd::engine::evaluate_function: "
+    for e in events:
+        if not e.name.startswith(prefix):
+            continue
+        seq = next((c.sequence_nr for c in e.cpu_children if c.sequence_nr >= 0), -1)
+        part = made.get(seq, "gradient accumulation" if "AccumulateGrad" in e.name else "?")
+        ms = e.cpu_time_total / 1000.0 / steps
+        total[part] += ms
+        kinds[part][e.name[len(prefix):]] += ms
+    name = {"decoder rollout": "decoder rollout, but its context steps (LSTM cell, output)"}
+    return {name.get(p, p): (t, dict(kinds[p].most_common(3))) for p, t in total.most_common()}
+
+
 def main(argv=None) -> int:
     import torch
 
@@ -109,8 +184,25 @@ def main(argv=None) -> int:
     p.add_argument("--variant", default="ours")
     p.add_argument("--steps", type=int, default=5)
     p.add_argument("--json", action="store_true")
+    p.add_argument("--backward", action="store_true",
+                   help="split the backward by forward part (under the profiler)")
     a = p.parse_args(argv)
     torch.set_num_threads(1)
+    if a.backward:
+        res = {str(b): backward_by_part(b, a.variant) for b in a.batches}
+        if a.json:
+            print(json.dumps(res, indent=1))
+            return 0
+        for b, parts in res.items():
+            tot = sum(t for t, _ in parts.values())
+            print(f"| backward of {a.variant}, batch {b}, by forward part | ms (profiled) "
+                  "| share | costliest nodes (ms) |")
+            print("|---|---|---|---|")
+            for part, (t, kinds) in parts.items():
+                top = ", ".join(f"{k} {v:.1f}" for k, v in kinds.items())
+                print(f"| {part} | {t:.1f} | {t / tot:.0%} | {top} |")
+            print(f"| total | {tot:.1f} | | |")
+        return 0
     res = {str(b): breakdown(b, a.variant, a.steps) for b in a.batches}
     if a.json:
         print(json.dumps(res, indent=1))
