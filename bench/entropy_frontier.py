@@ -89,14 +89,36 @@ def matched(rows: list[dict], language: str, baselines: list[str]) -> list[dict]
                 [r[ent] for r in curve], [r["minFDE@3s"] for r in curve], bb[ent])
             m[f"language_{ent}_at_baseline_minFDE@3s"] = _interp(
                 [r["minFDE@3s"] for r in curve], [r[ent] for r in curve], bb["minFDE@3s"])
+            m[f"minFDE@3s_gap_over_shared_{ent}"] = _gap(
+                curve, sorted((r for r in rows if r["run"] == b), key=lambda r: r["noise_scale"]),
+                ent)
         out.append(m)
     return out
 
 
+def _gap(lang: list[dict], base: list[dict], ent: str, points: int = 101) -> dict | None:
+    """The baseline's minFDE@3s minus the language model's, both read off their curves at
+    the same entropy, over the range of entropies that both sweeps reach: its min and max
+    (positive: the language model is better there), and the range. None without overlap."""
+    le, be = [r[ent] for r in lang], [r[ent] for r in base]
+    lo, hi = max(min(le), min(be)), min(max(le), max(be))
+    if lo > hi:
+        return None
+    gaps = []
+    for k in range(points):
+        e = hi if k == points - 1 else lo + (hi - lo) * k / (points - 1)
+        fb = _interp(be, [r["minFDE@3s"] for r in base], e)
+        fl = _interp(le, [r["minFDE@3s"] for r in lang], e)
+        gaps.append(fb - fl)
+    return {"min": min(gaps), "max": max(gaps), "entropy_range": [lo, hi]}
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--data", required=True)
-    ap.add_argument("--group", nargs="+", action="append", required=True,
+    ap.add_argument("--data")
+    ap.add_argument("--from-json", metavar="FILE",
+                    help="print the tables again from an earlier --json output (no evaluation)")
+    ap.add_argument("--group", nargs="+", action="append",
                     metavar="LABEL name=RUN", help="a label, then name=run pairs")
     ap.add_argument("--language", help="name of the language model in each group "
                                        "(default: the group's first)")
@@ -107,6 +129,19 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--jobs", type=int, default=1)
     ap.add_argument("--json", action="store_true")
     a = ap.parse_args(argv)
+    if a.from_json:
+        res = json.loads(Path(a.from_json).read_text())
+        labels: dict[str, list[str]] = {}
+        for r in res["rows"]:
+            g, n = r["run"].split(":", 1)
+            if n not in labels.setdefault(g, []):
+                labels[g].append(n)
+        res["matched"] = {g: matched(res["rows"], f"{g}:{a.language or ns[0]}",
+                                     [f"{g}:{n}" for n in ns if n != (a.language or ns[0])])
+                          for g, ns in labels.items()}
+        return _print(res, a.json)
+    if not a.group or not a.data:
+        ap.error("--data and --group are required (or --from-json)")
     scales = [float(x) for x in a.scales.split(",")]
     if 1.0 not in scales:
         ap.error("--scales must include 1 (the models as trained)")
@@ -139,7 +174,12 @@ def main(argv: list[str] | None = None) -> int:
            "matched": comps,
            "seconds": round(time.perf_counter() - t, 1),
            "entropy_units": "nats (kde mode)", "minFDE_units": "m, best of 6, independent"}
-    if a.json:
+    return _print(res, a.json)
+
+
+def _print(res: dict, as_json: bool) -> int:
+    rows, comps = res["rows"], res["matched"]
+    if as_json:
         print(json.dumps(res, indent=1))
         return 0
     f = lambda v, p=3: "-" if v is None else f"{v:.{p}f}"  # noqa: E731
@@ -153,8 +193,9 @@ def main(argv: list[str] | None = None) -> int:
     print()
     print("| group | baseline | its minFDE@3s / entropy / entropy_joint | language model's "
           "minFDE@3s at that entropy / entropy_joint | its entropy / entropy_joint at that "
-          "minFDE@3s |")
-    print("|---|---|---|---|---|")
+          "minFDE@3s | baseline minus language minFDE@3s at equal entropy / entropy_joint, "
+          "min to max over the shared range |")
+    print("|---|---|---|---|---|---|")
     for label, ms in comps.items():
         for m in ms:
             o = lambda v: "outside" if v is None else f"{v:.3f}"  # noqa: E731
@@ -164,10 +205,17 @@ def main(argv: list[str] | None = None) -> int:
                   f"{o(m['language_minFDE@3s_at_baseline_entropy'])} / "
                   f"{o(m['language_minFDE@3s_at_baseline_entropy_joint'])} | "
                   f"{o(m['language_entropy_at_baseline_minFDE@3s'])} / "
-                  f"{o(m['language_entropy_joint_at_baseline_minFDE@3s'])} |")
+                  f"{o(m['language_entropy_joint_at_baseline_minFDE@3s'])} | "
+                  f"{_span(m['minFDE@3s_gap_over_shared_entropy'])} / "
+                  f"{_span(m['minFDE@3s_gap_over_shared_entropy_joint'])} |")
     print(f"\n({res['seconds']} s; entropy {res['entropy_units']}; minFDE "
-          f"{res['minFDE_units']}; seed {a.seed})", file=sys.stderr)
+          f"{res['minFDE_units']}; seed {res['seed']})", file=sys.stderr)
     return 0
+
+
+def _span(g: dict | None) -> str:
+    return "no overlap" if g is None else f"{g['min']:+.2f} to {g['max']:+.2f}"
+
 
 
 if __name__ == "__main__":

@@ -41,6 +41,12 @@ def test_matched_interpolates_between_the_scales_that_bracket():
     assert lstm["language_minFDE@3s_at_baseline_entropy"] == pytest.approx(2.25)
     assert lstm["language_minFDE@3s_at_baseline_entropy_joint"] == pytest.approx(2.75)
     assert lstm["language_entropy_at_baseline_minFDE@3s"] == pytest.approx(-1.8)
+    # the curves compared at equal entropy over the range both reach (-2 to -1.25 nats):
+    # lstm 4.0 -> 2.8 m, ours 3.0 -> 2.25 m, so the gap runs from 1.0 down to 0.55 m
+    g = lstm["minFDE@3s_gap_over_shared_entropy"]
+    assert g["entropy_range"] == [-2.0, -1.25]
+    assert g["min"] == pytest.approx(0.55) and g["max"] == pytest.approx(1.0)
+    assert m["g:mha"]["minFDE@3s_gap_over_shared_entropy"] is None  # no overlap
     # beyond the sweep: said, not extrapolated
     assert m["g:mha"]["language_minFDE@3s_at_baseline_entropy"] is None
     assert m["g:mha"]["language_entropy_at_baseline_minFDE@3s"] is None
@@ -69,6 +75,12 @@ def test_a_sweep_on_a_tiny_pair(tmp_path, capsys):
     assert rows[("s3:lstm", 0.0)]["entropy"] < rows[("s3:lstm", 1.0)]["entropy"]
     assert rows[("s3:ours", 0.0)]["entropy"] < rows[("s3:ours", 1.0)]["entropy"]
     assert res["matched"]["s3"][0]["baseline"] == "s3:lstm"
+    # the tables again from the saved output, without evaluating
+    saved = tmp_path / "frontier.json"
+    saved.write_text(json.dumps(res))
+    assert b.main(["--from-json", str(saved), "--json"]) == 0
+    again = json.loads(capsys.readouterr().out)
+    assert again["matched"] == res["matched"] and again["rows"] == res["rows"]
     with pytest.raises(SystemExit):
         b.main(["--data", str(ds), "--group", "s3", f"ours={tmp_path / 'ours'}",
                 f"lstm={tmp_path / 'lstm'}", "--scales", "0,0.5"])  # no scale 1
