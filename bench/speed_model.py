@@ -17,7 +17,12 @@ CPU time instead of the wall clock (less disturbed still).
 - ``train_agents_per_s``: one generator step of ``ours`` (min-of-N ADE + caption CE + GAN
   term, backward, Adam) on batch 32 (the paper's), N = 6; ``train_scenes_per_s`` the same
   in scenes; ``train_agents_per_s_<variant>_1thread``;
-  ``train_agents_per_s_batch128_1thread`` (batch 128).
+  ``train_agents_per_s_batch128_1thread`` (batch 128). These use the model's own
+  defaults (teacher forcing 0: every sample decodes a sentence sampled by the untrained
+  generator, which almost always names an agent, the token encoder's worst case);
+  ``train_agents_per_s_trainer_defaults_1thread`` is the step ``nlcap train`` runs by
+  default (teacher forcing 0.9, description dropout 0.1, dropout 0.2: most agents read
+  their reference description, here the :data:`MIX` labels, 2 in 7 naming an agent).
 - ``predict_scenes_per_s_1thread``: :meth:`NlcapModel.predict` on 32 Scenes, N = 6
   (collation and the world-frame transform included).
 - ``infer_agents_per_s_reference_1thread`` / ``..._described_reference_1thread``: the
@@ -256,6 +261,11 @@ def run(quick: bool) -> dict[str, float]:
         out["infer_agents_per_s_described_1thread"] = agents(big) / infer(
             m, big, descriptions=big.tokens)
         out["train_agents_per_s_batch128_1thread"] = agents(b128) / train(m, b128)
+        from nlcap.train import TrainConfig, make_model
+
+        torch.manual_seed(0)
+        mt = make_model(TrainConfig(data="-", out="-", decoder="ours"), vocab, None)
+        out["train_agents_per_s_trainer_defaults_1thread"] = agents(small) / train(mt, small)
         m.eval()
         out["predict_scenes_per_s_1thread"] = 32 / _best(
             lambda: m.predict(scenes[:32], 6, seed=0), reps)
