@@ -668,3 +668,35 @@ def test_families_chain_keeps_concurrent_words_and_caps():
             assert len(t3) <= 3 and t8[:len(t3)] == t3
     with pytest.raises(ValueError, match="chain"):
         SyntheticConfig(chain="all")
+
+
+def test_window_stats_equal_the_plain_gathers():
+    """``_wmean_std`` takes the before-window statistics of step s >= w from the after
+    window of step s - w; they must equal, bit for bit, the plain computation (prefix sums
+    gathered at each step's window ends), including windows cut by either end, w >= T and
+    invalid steps."""
+    rng = np.random.default_rng(3)
+    for t in (1, 2, 5, 8, 50, 91):
+        for w in (1, 3, 5, 8, 120):
+            for edge in (None, 1, 3):
+                x = (rng.normal(size=(17, t)) * 5).astype(np.float32)
+                ok = rng.random((17, t)) > 0.15
+                e = w if edge is None else max(1, min(edge, w))
+                xv = np.where(ok, x, 0.0).astype(np.float64)
+                c1 = np.concatenate([np.zeros((17, 1)), np.cumsum(xv, 1)], 1)
+                c2 = np.concatenate([np.zeros((17, 1)), np.cumsum(xv * xv, 1)], 1)
+                cb = np.concatenate([np.zeros((17, 1), np.int32),
+                                     np.cumsum(ok, 1, dtype=np.int32)], 1)
+                s = np.arange(t)
+                want = []
+                okw = np.ones((17, t), bool)
+                for a, b, need in ((np.clip(s - w, 0, t), s, np.where(s - w >= 0, w, e)),
+                                   (s, np.clip(s + w, 0, t), np.where(s + w <= t, w, e))):
+                    cnt = cb[:, b] - cb[:, a]
+                    m = (c1[:, b] - c1[:, a]) / np.maximum(cnt, 1)
+                    var = np.maximum((c2[:, b] - c2[:, a]) / np.maximum(cnt, 1) - m * m, 0.0)
+                    want += [m, np.sqrt(var)]
+                    okw &= (cnt == (b - a)[None]) & (cnt >= need[None])
+                got = syn._wmean_std(x, ok, w, edge)
+                for g, ref in zip(got, want + [okw]):
+                    assert g.dtype == ref.dtype and np.array_equal(g, ref), (t, w, edge)

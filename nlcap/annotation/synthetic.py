@@ -448,8 +448,23 @@ def _wmean_std(x: np.ndarray, ok: np.ndarray, w: int, edge: int | None = None):
         var = np.maximum(s2 / np.maximum(cnt, 1) - m * m, 0.0)
         return m, np.sqrt(var), (cnt == span) & (cnt >= need)
 
-    mb, sb, okb = stats(True, need_b)
     ma, sa, oka = stats(False, need_a)
+    if w >= t:
+        mb, sb, okb = stats(True, need_b)
+        return mb, sb, ma, sa, okb & oka
+    # the window before step s >= w is the one after step s - w (the same subtraction of
+    # the same prefix sums, the same span and need): those statistics, shifted, bit for
+    # bit; only the first w steps' windows (cut by the start) are computed here
+    s1, s2, cnt = (np.subtract(c[:, :w], c[:, :1]) for c in (c1, c2, cb))
+    m0 = s1 / np.maximum(cnt, 1)
+    var0 = np.maximum(s2 / np.maximum(cnt, 1) - m0 * m0, 0.0)
+    mb = np.empty_like(ma)
+    sb = np.empty_like(sa)
+    okb = np.empty_like(oka)
+    mb[:, :w], mb[:, w:] = m0, ma[:, :t - w]
+    sb[:, :w], sb[:, w:] = np.sqrt(var0), sa[:, :t - w]
+    okb[:, :w] = (cnt == steps[None, :w]) & (cnt >= need_b[:, :w])
+    okb[:, w:] = oka[:, :t - w]
     return mb, sb, ma, sa, okb & oka
 
 
