@@ -29,8 +29,6 @@ import sys
 import time
 from pathlib import Path
 
-import numpy as np
-
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 PARTS = (("encoder", "encoder", "forward"), ("generator, sampled", "sentence", "sample"),
@@ -55,19 +53,12 @@ def _timed(obj, name: str, label: str, acc: dict[str, float]) -> None:
 def breakdown(batch_scenes: int, variant: str = "ours", steps: int = 5) -> dict[str, float]:
     import torch
 
-    from speed_model import MIX, bench_scenes
+    from speed_model import _bench_batch
 
-    from nlcap.data import collate
-    from nlcap.model import NlcapConfig, NlcapModel
-    from nlcap.vocab.base import SyntheticVocabulary
+    from nlcap.model import NlcapModel
 
-    vocab = SyntheticVocabulary()
-    scenes = bench_scenes(batch_scenes)
-    rng = np.random.default_rng(1)
-    toks = [np.array([vocab.encode(MIX[rng.integers(len(MIX))], max_len=10) for _ in range(4)])
-            for _ in scenes]
-    cfg = NlcapConfig.for_vocabulary(vocab, variant)
-    batch = collate(scenes, cfg.batch_config(), toks)
+    vocab, cfg, batch = _bench_batch(batch_scenes)
+    cfg = type(cfg).for_vocabulary(vocab, variant)
     torch.manual_seed(0)
     model = NlcapModel(cfg, vocab=vocab).train()
     acc: dict[str, float] = {}

@@ -24,6 +24,22 @@ def real_data(sub: str = "") -> Path:
     return p
 
 
+def load_bench(script: str):
+    """The module of ``bench/<script>.py`` (the bench scripts are not a package), imported
+    once as ``bench_<script>``."""
+    import importlib.util
+    import sys
+
+    name = f"bench_{script}"
+    if name not in sys.modules:
+        spec = importlib.util.spec_from_file_location(
+            name, Path(__file__).resolve().parents[1] / "bench" / f"{script}.py")
+        mod = importlib.util.module_from_spec(spec)
+        sys.modules[name] = mod
+        spec.loader.exec_module(mod)  # type: ignore[union-attr]
+    return sys.modules[name]
+
+
 def make_scene(seed: int = 0, n_agents: int = 3, n_past: int = 20, n_future: int = 30,
                lanes: bool = True, scenario_id: str | None = None):
     """A small random-walk scene for tests (not physically meaningful)."""

@@ -3,14 +3,14 @@ pedestrian labeller, and the --quick path on a tiny subset of the real files."""
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import math
-import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
+
+from conftest import load_bench
 
 ROOT = Path(__file__).resolve().parents[1]
 ETH = ROOT.parent / "shared" / "data" / "real" / "eth_ucy"
@@ -19,14 +19,7 @@ needs_real = pytest.mark.skipif(not ETH.is_dir(), reason=f"ETH/UCY samples absen
 
 
 def _bench():
-    name = "bench_eth_ucy"
-    if name in sys.modules:
-        return sys.modules[name]
-    spec = importlib.util.spec_from_file_location(name, ROOT / "bench" / "eth_ucy.py")
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules[name] = mod
-    spec.loader.exec_module(mod)  # type: ignore[union-attr]
-    return mod
+    return load_bench("eth_ucy")
 
 
 def brute_force_pairs(path: Path, need: int = 20) -> set[tuple[int, int]]:
