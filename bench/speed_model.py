@@ -101,11 +101,9 @@ def bench_scenes(n: int, seed: int = 0):
     return out
 
 
-def _bench_batch(n_scenes: int, lo: int = 0, hi: int | None = None):
-    """The bench's training batch: scenes ``lo:hi`` of :func:`bench_scenes` (``n_scenes``)
-    with descriptions from :data:`MIX`, as :func:`run` builds them."""
-    from nlcap.data import collate
-    from nlcap.model import NlcapConfig
+def _bench_data(n_scenes: int):
+    """The synthetic vocabulary, :func:`bench_scenes` (``n_scenes``) and a description per
+    agent drawn from :data:`MIX` (``[4, M]`` ids per scene)."""
     from nlcap.vocab.base import SyntheticVocabulary
 
     vocab = SyntheticVocabulary()
@@ -113,6 +111,16 @@ def _bench_batch(n_scenes: int, lo: int = 0, hi: int | None = None):
     rng = np.random.default_rng(1)
     toks = [np.array([vocab.encode(MIX[rng.integers(len(MIX))], max_len=10) for _ in range(4)])
             for _ in scenes]
+    return vocab, scenes, toks
+
+
+def _bench_batch(n_scenes: int, lo: int = 0, hi: int | None = None):
+    """The bench's training batch: scenes ``lo:hi`` of :func:`_bench_data` (``n_scenes``),
+    as :func:`run` builds them."""
+    from nlcap.data import collate
+    from nlcap.model import NlcapConfig
+
+    vocab, scenes, toks = _bench_data(n_scenes)
     cfg = NlcapConfig.for_vocabulary(vocab, "ours")
     hi = n_scenes if hi is None else hi
     return vocab, cfg, collate(scenes[lo:hi], cfg.batch_config(), toks[lo:hi])
@@ -206,14 +214,9 @@ def run(quick: bool) -> dict[str, float]:
     from nlcap.data import collate
     from nlcap.model import NlcapConfig, NlcapModel
     from nlcap.model.decoder import LanguageContext
-    from nlcap.vocab.base import SyntheticVocabulary
 
     reps = 2 if quick else 5
-    vocab = SyntheticVocabulary()
-    scenes = bench_scenes(256)
-    rng = np.random.default_rng(1)
-    toks = [np.array([vocab.encode(MIX[rng.integers(len(MIX))], max_len=10) for _ in range(4)])
-            for _ in scenes]
+    vocab, scenes, toks = _bench_data(256)
     cfg0 = NlcapConfig.for_vocabulary(vocab, "ours")
     big = collate(scenes, cfg0.batch_config(), toks)
     small = collate(scenes[:32], cfg0.batch_config(), toks[:32])

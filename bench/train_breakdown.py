@@ -37,6 +37,14 @@ PARTS = (("encoder", "encoder", "forward"), ("generator, sampled", "sentence", "
          ("discriminator", "discriminator", "forward"))
 
 
+def _part(model, path: str):
+    """``model.<path>`` (dotted), or None where the variant has no such part."""
+    obj = model
+    for name in path.split("."):
+        obj = getattr(obj, name, None)
+    return obj
+
+
 def _timed(obj, name: str, label: str, acc: dict[str, float]) -> None:
     f = getattr(obj, name)
 
@@ -63,9 +71,7 @@ def breakdown(batch_scenes: int, variant: str = "ours", steps: int = 5) -> dict[
     model = NlcapModel(cfg, vocab=vocab).train()
     acc: dict[str, float] = {}
     for label, path, meth in PARTS:
-        obj = model
-        for part in path.split("."):
-            obj = getattr(obj, part, None)
+        obj = _part(model, path)
         if obj is not None:
             _timed(obj, meth, label, acc)
     opt = torch.optim.Adam(model.generator_parameters(), 1e-3)
@@ -115,9 +121,7 @@ def backward_by_part(batch_scenes: int, variant: str = "ours", steps: int = 2
     model = NlcapModel(cfg, vocab=vocab).train()
     parts = PARTS + (("decoder: context steps", "decoder.context", "step"),)
     for label, path, meth in parts:
-        obj = model
-        for part in path.split("."):
-            obj = getattr(obj, part, None)
+        obj = _part(model, path)
         if obj is None:
             continue
         f = getattr(obj, meth)
