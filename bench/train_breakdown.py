@@ -1,10 +1,13 @@
 """Where one training step of ``ours`` spends its time (CPU, one thread).
 
-``python bench/train_breakdown.py [--batches 32 128] [--variant ours] [--steps 5] [--json]``
+``python bench/train_breakdown.py [--batches 32 128] [--variant ours] [--steps 5] [--json]
+[--backward] [--trainer-defaults]``
 
 The step is the one ``train_agents_per_s`` times in ``bench/speed_model.py`` (min-of-N ADE +
 caption cross-entropy + GAN term, N = 6, backward, Adam; the bench's scenes, 4 agents each,
-paper-sized model, untrained). The forward is split by timing the model's parts where they
+paper-sized model, untrained); with ``--trainer-defaults`` the one
+``train_agents_per_s_trainer_defaults_1thread`` times (the model as ``nlcap train`` builds
+it: teacher forcing 0.9, description dropout 0.1, dropout 0.2). The forward is split by timing the model's parts where they
 are called (encoder, sentence generator free-running and teacher-forced, the language
 context's start, the decoder rollout, the discriminator); ``forward other`` is the rest of
 the forward (losses, frames, glue). Backward and the optimiser step are timed whole. Mean
@@ -58,17 +61,31 @@ def _timed(obj, name: str, label: str, acc: dict[str, float]) -> None:
     setattr(obj, name, wrapper)  # an instance attribute: the class is untouched
 
 
-def breakdown(batch_scenes: int, variant: str = "ours", steps: int = 5) -> dict[str, float]:
+def _model(batch_scenes: int, variant: str, trainer_defaults: bool):
+    """The untrained model in training mode and the bench batch: the model's own defaults,
+    or (``trainer_defaults``) the settings ``nlcap train`` gives it (teacher forcing 0.9,
+    description dropout 0.1, dropout 0.2)."""
     import torch
 
     from speed_model import _bench_batch
 
     from nlcap.model import NlcapModel
+    from nlcap.train import TrainConfig, make_model
 
     vocab, cfg, batch = _bench_batch(batch_scenes)
-    cfg = type(cfg).for_vocabulary(vocab, variant)
     torch.manual_seed(0)
-    model = NlcapModel(cfg, vocab=vocab).train()
+    if trainer_defaults:
+        model = make_model(TrainConfig(data="-", out="-", decoder=variant), vocab, None)
+    else:
+        model = NlcapModel(type(cfg).for_vocabulary(vocab, variant), vocab=vocab)
+    return model.train(), batch
+
+
+def breakdown(batch_scenes: int, variant: str = "ours", steps: int = 5,
+              trainer_defaults: bool = False) -> dict[str, float]:
+    import torch
+
+    model, batch = _model(batch_scenes, variant, trainer_defaults)
     acc: dict[str, float] = {}
     for label, path, meth in PARTS:
         obj = _part(model, path)
@@ -102,7 +119,8 @@ def breakdown(batch_scenes: int, variant: str = "ours", steps: int = 5) -> dict[
     return out
 
 
-def backward_by_part(batch_scenes: int, variant: str = "ours", steps: int = 2
+def backward_by_part(batch_scenes: int, variant: str = "ours", steps: int = 2,
+                     trainer_defaults: bool = False
                      ) -> dict[str, tuple[float, dict[str, float]]]:
     """Backward milliseconds per step by forward part (see the module docs):
     ``{part: (ms, {node type: ms})}``."""
@@ -111,14 +129,7 @@ def backward_by_part(batch_scenes: int, variant: str = "ours", steps: int = 2
     import torch
     from torch.profiler import ProfilerActivity, profile, record_function
 
-    from speed_model import _bench_batch
-
-    from nlcap.model import NlcapModel
-
-    vocab, cfg, batch = _bench_batch(batch_scenes)
-    cfg = type(cfg).for_vocabulary(vocab, variant)
-    torch.manual_seed(0)
-    model = NlcapModel(cfg, vocab=vocab).train()
+    model, batch = _model(batch_scenes, variant, trainer_defaults)
     parts = PARTS + (("decoder: context steps", "decoder.context", "step"),)
     for label, path, meth in parts:
         obj = _part(model, path)
@@ -181,10 +192,14 @@ def main(argv=None) -> int:
     p.add_argument("--json", action="store_true")
     p.add_argument("--backward", action="store_true",
                    help="split the backward by forward part (under the profiler)")
+    p.add_argument("--trainer-defaults", action="store_true",
+                   help="the model as `nlcap train` builds it (teacher forcing 0.9, description "
+                        "dropout 0.1, dropout 0.2) instead of the model's own defaults")
     a = p.parse_args(argv)
+    td = a.trainer_defaults
     torch.set_num_threads(1)
     if a.backward:
-        res = {str(b): backward_by_part(b, a.variant) for b in a.batches}
+        res = {str(b): backward_by_part(b, a.variant, trainer_defaults=td) for b in a.batches}
         if a.json:
             print(json.dumps(res, indent=1))
             return 0
@@ -198,7 +213,7 @@ def main(argv=None) -> int:
                 print(f"| {part} | {t:.1f} | {t / tot:.0%} | {top} |")
             print(f"| total | {tot:.1f} | | |")
         return 0
-    res = {str(b): breakdown(b, a.variant, a.steps) for b in a.batches}
+    res = {str(b): breakdown(b, a.variant, a.steps, td) for b in a.batches}
     if a.json:
         print(json.dumps(res, indent=1))
         return 0

@@ -35,8 +35,12 @@ def one_thread():
 
 @pytest.fixture
 def reference(monkeypatch):
-    """Call to switch the language decoder to its plain computation (undone after the test)."""
-    return lambda: monkeypatch.setattr(LanguageContext, "fast", False)
+    """Call to switch the language decoder to its plain computation (undone after the test),
+    and to sample a sentence for every row, fixed descriptions included."""
+    def plain():
+        monkeypatch.setattr(LanguageContext, "fast", False)
+        monkeypatch.setattr(NlcapModel, "skip_fixed_sampling", False)
+    return plain
 
 
 def ids(*words, bos=True, eos=True) -> list[int]:
@@ -193,6 +197,28 @@ def test_training_losses_and_gradients_match(teacher, batch, reference):
     assert g.keys() == g_ref.keys()
     assert any(k.startswith("decoder.context.token_encoder") for k in g)
     assert any(k.startswith("decoder.context.agent_") for k in g)
+    for k in g:
+        scale = float(g_ref[k].abs().max())
+        close(g[k], g_ref[k], f"gradient of {k}", atol=1e-5 * max(1.0, scale))
+
+
+@pytest.mark.parametrize("teacher,drop", [(1.0, 0.0), (0.5, 0.3), (0.0, 1.0), (0.8, 0.0)])
+def test_skipping_the_sample_of_fixed_descriptions_is_exact(teacher, drop, batch, monkeypatch):
+    """Under teacher forcing only the rows without a fixed description are sampled (their
+    Gumbel noise is the one a full sample gives them): the same sentences, losses and
+    gradients as sampling every row; (0, 1): every row fixed, none sampled."""
+    m = model(teacher_forcing=teacher, description_dropout=drop)
+    loss, g = grads(m, batch)
+    out = m.compute_losses(batch, 3, generator=gen(3)).output
+    monkeypatch.setattr(NlcapModel, "skip_fixed_sampling", False)
+    loss_ref, g_ref = grads(m, batch)
+    ref = m.compute_losses(batch, 3, generator=gen(3)).output
+    assert torch.equal(out.token_ids, ref.token_ids)
+    close(out.token_logits, ref.token_logits, "logits")
+    close(out.trajectories, ref.trajectories, "trajectories")
+    close(loss, loss_ref, "loss")
+    assert g.keys() == g_ref.keys()
+    assert any(k.startswith("sentence.") for k in g)
     for k in g:
         scale = float(g_ref[k].abs().max())
         close(g[k], g_ref[k], f"gradient of {k}", atol=1e-5 * max(1.0, scale))

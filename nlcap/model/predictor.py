@@ -346,6 +346,10 @@ class NlcapModel(PreTrainedModel):
     config_class = NlcapConfig
     base_model_prefix = "nlcap"
     main_input_name = "batch"
+    #: skip the free-running sample for agents whose description is fixed when the logits
+    #: are the teacher-forced ones anyway (training with teacher forcing; exact: each row
+    #: keeps its Gumbel noise). False: sample every row (the plain computation, for tests)
+    skip_fixed_sampling: bool = True
 
     def __init__(self, config: NlcapConfig, vocab=None, pretrained_embeddings=None):
         super().__init__(config)
@@ -547,17 +551,7 @@ class NlcapModel(PreTrainedModel):
             disp = enc["last_disp"].unsqueeze(1).expand(b, n, a, 2)
             h0f = torch.cat([h0, disp.to(h0.dtype)], dim=-1).reshape(b * n * a, -1)
             zf = zs.reshape(-1, c.noise_dim)
-            logits, ids, onehot = self.sentence.sample(
-                h0f, zf, self.gumbel_temperature, hard_grad=c.straight_through,
-                generator=generator, greedy=greedy)
-            if reference_tokens is not None and c.sentence_feedback:
-                ref = self._fixed_tokens(reference_tokens, b, a).unsqueeze(1).expand(b, n, a, m)
-                logits = self.sentence(h0f, zf, reference=ref.reshape(-1, m))
-            logits = logits.reshape(b, n, a, m, c.vocab_size)
-            ids = ids.reshape(b, n, a, m)
-            onehot = None if onehot is None else onehot.reshape(b, n, a, m, c.vocab_size)
-            emb = self.token_embedding(ids=ids) if onehot is None else \
-                self.token_embedding(onehot=onehot)
+            fixed = fm = None
             if descriptions is not None:
                 fixed = self._fixed_tokens(descriptions, b, a)
                 fmask = torch.ones(b, a, dtype=torch.bool, device=dev) if description_mask is None \
@@ -566,9 +560,38 @@ class NlcapModel(PreTrainedModel):
                     raise ValueError(f"description_mask must be [B={b}, A={a}], got "
                                      f"{tuple(fmask.shape)}")
                 fm = fmask[:, None, :, None].expand(b, n, a, m)
-                ids = torch.where(fm, fixed.unsqueeze(1).expand(b, n, a, m), ids)
-                emb = torch.where(fm.unsqueeze(-1),
-                                  self.token_embedding(ids=fixed).unsqueeze(1).to(emb.dtype), emb)
+            teacher_logits = reference_tokens is not None and c.sentence_feedback
+            if fixed is not None and teacher_logits and self.skip_fixed_sampling:
+                # only the rows without a fixed description need a sampled sentence: the
+                # others read theirs, and every row's logits are the teacher-forced ones
+                r_all = b * n * a
+                rows = (~fm[..., 0]).reshape(-1).nonzero().squeeze(1)
+                _, ids_s, hot_s = self.sentence.sample(
+                    h0f[rows], zf[rows], self.gumbel_temperature, hard_grad=c.straight_through,
+                    generator=generator, greedy=greedy, noise_rows=(r_all, rows))
+                ids = fixed.unsqueeze(1).expand(b, n, a, m).reshape(r_all, m)
+                ids = ids.index_copy(0, rows, ids_s).reshape(b, n, a, m)
+                emb_s = self.token_embedding(ids=ids_s) if hot_s is None else \
+                    self.token_embedding(onehot=hot_s)
+                emb = self.token_embedding(ids=fixed).unsqueeze(1).expand(
+                    b, n, a, m, emb_s.shape[-1]).reshape(r_all, m, -1).to(emb_s.dtype)
+                emb = emb.index_copy(0, rows, emb_s).reshape(b, n, a, m, -1)
+            else:
+                logits, ids, onehot = self.sentence.sample(
+                    h0f, zf, self.gumbel_temperature, hard_grad=c.straight_through,
+                    generator=generator, greedy=greedy)
+                ids = ids.reshape(b, n, a, m)
+                onehot = None if onehot is None else onehot.reshape(b, n, a, m, c.vocab_size)
+                emb = self.token_embedding(ids=ids) if onehot is None else \
+                    self.token_embedding(onehot=onehot)
+                if fixed is not None:
+                    ids = torch.where(fm, fixed.unsqueeze(1).expand(b, n, a, m), ids)
+                    emb = torch.where(fm.unsqueeze(-1), self.token_embedding(ids=fixed).unsqueeze(1)
+                                      .to(emb.dtype), emb)
+            if teacher_logits:
+                ref = self._fixed_tokens(reference_tokens, b, a).unsqueeze(1).expand(b, n, a, m)
+                logits = self.sentence(h0f, zf, reference=ref.reshape(-1, m))
+            logits = logits.reshape(b, n, a, m, c.vocab_size)
             tmask = readable_tokens(ids, c.pad_id, c.eos_id) & agent_mask[:, None, :, None]
             agent_ids = torch.tensor(c.agent_token_ids, dtype=ids.dtype, device=dev)
             is_agent = torch.isin(ids, agent_ids)

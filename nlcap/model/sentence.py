@@ -45,7 +45,8 @@ def gumbel_noise(shape: torch.Size | tuple[int, ...], generator: torch.Generator
 
 
 def gumbel_sample(logits: torch.Tensor, tau: float = 1.0, *, hard_grad: bool = True,
-                  generator: torch.Generator | None = None, greedy: bool = False
+                  generator: torch.Generator | None = None, greedy: bool = False,
+                  noise_rows: tuple[int, torch.Tensor] | None = None
                   ) -> tuple[torch.Tensor, torch.Tensor | None]:
     """Sample one token per position from ``logits [..., V]``.
 
@@ -54,12 +55,18 @@ def gumbel_sample(logits: torch.Tensor, tau: float = 1.0, *, hard_grad: bool = T
     the tempered softmax). Otherwise the second value is None (use the ids).
     ``greedy`` takes ``argmax(logits)`` without noise (the most likely sentence); its
     straight-through gradient is that of ``softmax(logits / tau)``.
+    ``noise_rows = (R, rows)``: ``logits [r, V]`` are rows ``rows`` of R; the noise is drawn
+    for all R rows and those rows are taken, so the random stream is that of sampling all R.
     """
     if tau <= 0:
         raise ValueError(f"Gumbel-softmax temperature must be positive, got {tau}")
     z = logits.float().clamp(-LOGIT_CLAMP, LOGIT_CLAMP)
     if not greedy:
-        z = z + gumbel_noise(z.shape, generator, z.device)
+        if noise_rows is None:
+            z = z + gumbel_noise(z.shape, generator, z.device)
+        else:
+            total, rows = noise_rows
+            z = z + gumbel_noise((total,) + tuple(z.shape[1:]), generator, z.device)[rows]
     ids = z.max(dim=-1).indices  # = argmax (the first maximum), faster on CPU
     if not (hard_grad and torch.is_grad_enabled() and logits.requires_grad):
         return ids, None
@@ -140,15 +147,17 @@ class SentenceGenerator(nn.Module):
 
     def sample(self, h0: torch.Tensor, z: torch.Tensor, tau: float = 1.0, *,
                hard_grad: bool = True, generator: torch.Generator | None = None,
-               greedy: bool = False
+               greedy: bool = False, noise_rows: tuple[int, torch.Tensor] | None = None
                ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
         """Free-running sample: ``(logits [R, M, V], ids [R, M], onehot [R, M, V] or None)``
         (see :func:`gumbel_sample`; with feedback each step reads the previous sample,
-        through its straight-through one-hot when there is one)."""
+        through its straight-through one-hot when there is one). ``noise_rows = (R_all,
+        rows)``: ``h0`` and ``z`` are rows ``rows`` of R_all; each row gets the Gumbel noise
+        it would get if all R_all rows were sampled (the random stream is unchanged)."""
         if not self.feedback:
             logits = self(h0, z)
             ids, onehot = gumbel_sample(logits, tau, hard_grad=hard_grad, generator=generator,
-                                        greedy=greedy)
+                                        greedy=greedy, noise_rows=noise_rows)
             return logits, ids, onehot
         x = torch.cat([self.embed_in(h0), z], dim=-1)
         r = x.shape[0]
@@ -164,7 +173,7 @@ class SentenceGenerator(nn.Module):
             h, c = lstm_step(xt, h, c, w)
             lg = self._constrain(self.out(self.drop(h)), t, keep)
             ids, hot = gumbel_sample(lg, tau, hard_grad=hard_grad, generator=generator,
-                                     greedy=greedy)
+                                     greedy=greedy, noise_rows=noise_rows)
             prev = self.token_in(ids) if hot is None else hot @ self.token_in.weight
             all_logits.append(lg)
             all_ids.append(ids)
