@@ -22,7 +22,10 @@ CPU time instead of the wall clock (less disturbed still).
   generator, which almost always names an agent, the token encoder's worst case);
   ``train_agents_per_s_trainer_defaults_1thread`` is the step ``nlcap train`` runs by
   default (teacher forcing 0.9, description dropout 0.1, dropout 0.2: most agents read
-  their reference description, here the :data:`MIX` labels, 2 in 7 naming an agent).
+  their reference description, here the :data:`MIX` labels, 2 in 7 naming an agent);
+  ``train_agents_per_s_trainer_defaults_sample_all_1thread`` the same step with a sentence
+  sampled for every agent, fixed descriptions included (``NlcapModel.skip_fixed_sampling =
+  False``, the plain computation), beside it for the speed-up of that exact shortcut.
 - ``predict_scenes_per_s_1thread``: :meth:`NlcapModel.predict` on 32 Scenes, N = 6
   (collation and the world-frame transform included).
 - ``infer_agents_per_s_reference_1thread`` / ``..._described_reference_1thread``: the
@@ -34,7 +37,9 @@ CPU time instead of the wall clock (less disturbed still).
   ``DistributedDataParallel`` over the trainer's step module, one thread per process),
   global batch 32 (16 scenes per rank, the paper's 32 per optimiser step); wall clock of a
   step, between barriers, in agents of both ranks. ``train_agents_per_s_ddp2_rank32``: 32
-  scenes per rank (64 per optimiser step). ``train_agents_per_s_1proc_1thread`` is the one
+  scenes per rank (64 per optimiser step). ``train_agents_per_s_ddp2_trainer_defaults``:
+  global batch 32 with the trainer's default settings (the step ``nlcap train`` runs on two
+  processes). ``train_agents_per_s_1proc_1thread`` is the one
   process, one thread figure measured right before them, for the ratio (each rank is a
   fresh process, so the two figures see the same machine within seconds). On a machine
   whose two cores are busy with other work, two processes gain little or lose.
@@ -126,7 +131,18 @@ def _bench_batch(n_scenes: int, lo: int = 0, hi: int | None = None):
     return vocab, cfg, collate(scenes[lo:hi], cfg.batch_config(), toks[lo:hi])
 
 
-def _ddp_rank(per_rank: int, reps: int) -> None:
+def _trainer_model(vocab):
+    """The model as ``nlcap train`` builds it by default (teacher forcing 0.9, description
+    dropout 0.1, dropout 0.2), seeded."""
+    import torch
+
+    from nlcap.train import TrainConfig, make_model
+
+    torch.manual_seed(0)
+    return make_model(TrainConfig(data="-", out="-", decoder="ours"), vocab, None)
+
+
+def _ddp_rank(per_rank: int, reps: int, trainer_defaults: bool = False) -> None:
     """One rank of :func:`train_ddp` (started by it as ``speed_model.py --ddp-rank``, with
     the torchrun environment): the trainer's DDP set-up, timed generator steps; rank 0
     prints the best step's seconds as JSON."""
@@ -145,7 +161,7 @@ def _ddp_rank(per_rank: int, reps: int) -> None:
 
     vocab, cfg, batch = _bench_batch(per_rank * world, rank * per_rank, (rank + 1) * per_rank)
     torch.manual_seed(0)
-    model = NlcapModel(cfg, vocab=vocab).train()
+    model = (_trainer_model(vocab) if trainer_defaults else NlcapModel(cfg, vocab=vocab)).train()
     step_mod = DDP(_GenStep(model), find_unused_parameters=True)  # as nlcap.train does
     opt = torch.optim.Adam(model.generator_parameters(), 1e-3)
 
@@ -168,7 +184,8 @@ def _ddp_rank(per_rank: int, reps: int) -> None:
     dist.destroy_process_group()
 
 
-def train_ddp(per_rank: int, reps: int, world: int = 2) -> tuple[float, float]:
+def train_ddp(per_rank: int, reps: int, world: int = 2, trainer_defaults: bool = False
+              ) -> tuple[float, float]:
     """Agents per second of the generator step trained by ``world`` processes (see the
     module docs, ``train_agents_per_s_ddp2``; each rank one thread, niced like the caller)
     and agents per CPU second of all ranks together (each rank's best step)."""
@@ -185,7 +202,8 @@ def train_ddp(per_rank: int, reps: int, world: int = 2) -> tuple[float, float]:
     root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
     env["PYTHONPATH"] = os.pathsep.join([root, env.get("PYTHONPATH", "")]).rstrip(os.pathsep)
     procs = [subprocess.Popen([sys.executable, os.path.abspath(__file__), "--ddp-rank",
-                               str(per_rank), str(reps)],
+                               str(per_rank), str(reps)] + (["--trainer-defaults"]
+                                                            if trainer_defaults else []),
                               env=dict(env, RANK=str(r), LOCAL_RANK=str(r)),
                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
              for r in range(world)]
@@ -264,11 +282,15 @@ def run(quick: bool) -> dict[str, float]:
         out["infer_agents_per_s_described_1thread"] = agents(big) / infer(
             m, big, descriptions=big.tokens)
         out["train_agents_per_s_batch128_1thread"] = agents(b128) / train(m, b128)
-        from nlcap.train import TrainConfig, make_model
-
-        torch.manual_seed(0)
-        mt = make_model(TrainConfig(data="-", out="-", decoder="ours"), vocab, None)
+        mt = _trainer_model(vocab)
         out["train_agents_per_s_trainer_defaults_1thread"] = agents(small) / train(mt, small)
+        NlcapModel.skip_fixed_sampling = False
+        try:
+            mt = _trainer_model(vocab)
+            out["train_agents_per_s_trainer_defaults_sample_all_1thread"] = \
+                agents(small) / train(mt, small)
+        finally:
+            NlcapModel.skip_fixed_sampling = True
         m.eval()
         out["predict_scenes_per_s_1thread"] = 32 / _best(
             lambda: m.predict(scenes[:32], 6, seed=0), reps)
@@ -290,6 +312,9 @@ def run(quick: bool) -> dict[str, float]:
     out["train_agents_per_s_ddp2"], out["train_agents_per_cpu_s_ddp2"] = train_ddp(16, reps + 1)
     out["train_agents_per_s_ddp2_rank32"], out["train_agents_per_cpu_s_ddp2_rank32"] = \
         train_ddp(32, reps + 1)
+    out["train_agents_per_s_ddp2_trainer_defaults"], \
+        out["train_agents_per_cpu_s_ddp2_trainer_defaults"] = train_ddp(16, reps + 1,
+                                                                       trainer_defaults=True)
     if hasattr(os, "getloadavg"):
         out["model_load_avg_1min"] = round(os.getloadavg()[0], 2)
     return out
@@ -300,6 +325,6 @@ if __name__ == "__main__":
     import sys
 
     if sys.argv[1:2] == ["--ddp-rank"]:
-        _ddp_rank(int(sys.argv[2]), int(sys.argv[3]))
+        _ddp_rank(int(sys.argv[2]), int(sys.argv[3]), "--trainer-defaults" in sys.argv)
     else:
         print(json.dumps(run("--quick" in sys.argv), indent=1, sort_keys=True))
