@@ -25,7 +25,9 @@ CPU time instead of the wall clock (less disturbed still).
   their reference description, here the :data:`MIX` labels, 2 in 7 naming an agent);
   ``train_agents_per_s_trainer_defaults_sample_all_1thread`` the same step with a sentence
   sampled for every agent, fixed descriptions included (``NlcapModel.skip_fixed_sampling =
-  False``, the plain computation), beside it for the speed-up of that exact shortcut.
+  False``, the plain computation), beside it for the speed-up of that exact shortcut (every
+  agent of the bench's batch has a description; where fewer have one, as on real data, the
+  shortcut gains less).
 - ``predict_scenes_per_s_1thread``: :meth:`NlcapModel.predict` on 32 Scenes, N = 6
   (collation and the world-frame transform included).
 - ``infer_agents_per_s_reference_1thread`` / ``..._described_reference_1thread``: the
