@@ -20,6 +20,7 @@ Later stages add columns (e.g. ``descriptions`` from the annotators) with
 
 from __future__ import annotations
 
+import gc
 import hashlib
 import json
 import os
@@ -103,6 +104,56 @@ def scene_to_row(s: Scene) -> dict[str, Any]:
         ],
         "meta": json.dumps(s.meta, sort_keys=True),
     }
+
+
+def _list_column(tb, name: str):
+    """A list column of an Arrow table: (offsets ``[n + 1]``, flat values as numpy)."""
+    col = tb.column(name).combine_chunks()
+    return col.offsets.to_numpy(), col.values.to_numpy(zero_copy_only=False)
+
+
+def _table_to_scenes(tb, where: str) -> list[Scene]:
+    """The scenes of the rows of an Arrow table of :func:`_features` (the same Scenes as
+    :func:`row_to_scene` of each row)."""
+    n = tb.num_rows
+    py = {k: tb.column(k).to_pylist() for k in ("scenario_id", "source", "dt", "n_past",
+                                                 "n_agents", "n_steps", "focal", "track_ids",
+                                                 "agent_types", "meta")}
+    arrays = {k: _list_column(tb, k) for k in ("positions", "heading", "velocity", "valid")}
+    lanes = tb.column("lanes").combine_chunks()
+    lane_off = lanes.offsets.to_numpy()
+    lf = dict(zip([f.name for f in lanes.type.value_type], lanes.values.flatten()))
+    lane_py = {k: lf[k].to_pylist() for k in ("id", "is_intersection", "turn_direction",
+                                              "predecessors", "successors", "left_neighbor",
+                                              "right_neighbor")}
+    cl = lf["centerline"]
+    cl_off, cl_val = cl.offsets.to_numpy(), cl.values.to_numpy(zero_copy_only=False)
+    out = []
+    for r in range(n):
+        a, t = int(py["n_agents"][r]), int(py["n_steps"][r])
+
+        def arr(name, dtype, shape):
+            o, v = arrays[name]
+            return np.asarray(v[o[r]:o[r + 1]], dtype).reshape(shape)
+
+        lo, hi = int(lane_off[r]), int(lane_off[r + 1])
+        sl = slice(lo, hi)
+        lanes_r = Lane.many(lane_py["id"][sl], cl_val, cl_off[lo:hi + 1],
+                            lane_py["is_intersection"][sl], lane_py["turn_direction"][sl],
+                            lane_py["predecessors"][sl], lane_py["successors"][sl],
+                            lane_py["left_neighbor"][sl], lane_py["right_neighbor"][sl],
+                            where=f"{where}: scene {py['scenario_id'][r]!r}: ")
+        meta = py["meta"][r]
+        out.append(Scene(
+            scenario_id=py["scenario_id"][r], source=py["source"][r], dt=py["dt"][r],
+            n_past=py["n_past"][r], track_ids=tuple(py["track_ids"][r]),
+            agent_types=tuple(py["agent_types"][r]),
+            positions=arr("positions", np.float32, (a, t, 2)),
+            heading=arr("heading", np.float32, (a, t)),
+            velocity=arr("velocity", np.float32, (a, t, 2)),
+            valid=arr("valid", bool, (a, t)), focal=py["focal"][r], lanes=tuple(lanes_r),
+            meta=json.loads(meta) if meta else {}))
+    return out
 
 
 def row_to_scene(r: dict[str, Any]) -> Scene:
@@ -274,25 +325,47 @@ class SceneDataset(Sequence[Scene]):
         return row_to_scene(self.hf[i])
 
     def __iter__(self) -> Iterator[Scene]:
-        for batch in self.hf.iter(batch_size=256):
-            keys = list(batch)
-            for k in range(len(batch[keys[0]])):
-                yield row_to_scene({key: batch[key][k] for key in keys})
+        for k in range(0, len(self), 256):
+            yield from self.scenes(range(k, min(len(self), k + 256)))
+
+    def scenes(self, indices: Iterable[int]) -> list[Scene]:
+        """The scenes at ``indices`` (in that order): the same Scenes as ``[self[i] for i in
+        indices]``, decoded column by column from Arrow (numbers as array views, lanes built
+        by :meth:`Lane.many`) instead of row by row through Python lists, several times
+        faster (``bench/speed_readers.py``, ``dataset_scenes_per_s``)."""
+        idx = [int(i) + len(self) if int(i) < 0 else int(i) for i in indices]
+        for i in idx:
+            if not 0 <= i < len(self):
+                raise IndexError(f"scene index {i} outside 0..{len(self) - 1} in {self.path}")
+        if not idx:
+            return []
+        # the decoder makes tens of objects per lane and none of them forms a cycle: the
+        # cyclic collector, which would otherwise run again and again over everything the
+        # caller holds (a big column of descriptions, say), is paused while it runs
+        paused = gc.isenabled()
+        gc.disable()
+        try:
+            return _table_to_scenes(self.hf.with_format("arrow")[idx], str(self.path))
+        finally:
+            if paused:
+                gc.enable()
 
     def row(self, i: int) -> dict[str, Any]:
         return self.hf[int(i)]
 
     def column(self, name: str) -> list[Any]:
+        """The whole column as a Python list, converted from Arrow at once (``self.hf[name]``
+        is a lazy column whose every element costs a row lookup)."""
         if name not in self.hf.column_names:
             raise DatasetError(f"{self.path}: no column {name!r} (have {self.hf.column_names})")
-        return self.hf[name]
+        return self.hf.with_format("arrow")[name].to_pylist()
 
     @property
     def columns(self) -> list[str]:
         return list(self.hf.column_names)
 
     def index_of(self, scenario_id: str) -> int:
-        ids = self.hf["scenario_id"]
+        ids = self.column("scenario_id")
         try:
             return ids.index(scenario_id)
         except ValueError:
@@ -358,6 +431,52 @@ def select_agents(scene: Scene, max_agents: int = 4) -> list[int]:
         if others else np.zeros(0)
     order = [others[k] for k in np.argsort(d, kind="stable")]
     return [f] + order[: max_agents - 1]
+
+
+def resample_polylines(polylines: Sequence[np.ndarray], n: int) -> np.ndarray:
+    """:func:`resample_polyline` of each ``[P_k, 2]`` polyline at once: ``[K, n, 2]``, the
+    same numbers to the last bit (the arc lengths summed along each polyline in its own
+    order, ``np.linspace``'s steps, and ``np.interp``'s segment choice, formula and
+    fallbacks, written out over a padded ``[K, P_max]`` layout)."""
+    k = len(polylines)
+    counts = np.array([len(p) for p in polylines])
+    pm = int(counts.max())
+    pts = np.zeros((k, pm, 2), np.float64)
+    for i, p in enumerate(polylines):
+        pts[i, : len(p)] = p
+    inside = np.arange(pm)[None, :] < counts[:, None]  # [K, P_max]
+    d = np.diff(pts, axis=1)
+    seg = np.sqrt((d * d).sum(-1))  # = np.linalg.norm(..., axis=-1)
+    seg = np.where(inside[:, 1:], seg, 0.0)
+    s = np.concatenate([np.zeros((k, 1)), np.cumsum(seg, axis=1)], axis=1)  # [K, P_max]
+    end = s[np.arange(k), counts - 1]
+    out = np.repeat(pts[:, :1], n, axis=1)  # zero-length polylines: the first point
+    ok = end > 0
+    if not ok.any():
+        return out
+    s, pts, counts, end = s[ok], pts[ok], counts[ok], end[ok]
+    q = np.linspace(0.0, end, n).T  # [K', n]: the same numbers as one linspace per row
+    # np.interp: the segment j with s[j] <= q < s[j + 1] (counted, so repeats are skipped)
+    xp = np.where(inside[ok], s, np.inf)
+    j = (xp[:, None, :] <= q[:, :, None]).sum(-1) - 1  # [K', n]
+    last = counts[:, None] - 1
+    jj = np.clip(j, 0, last - 1)
+    rows = np.arange(len(s))[:, None]
+    x0, x1 = xp[rows, jj], xp[rows, jj + 1]
+    res = np.empty(q.shape + (2,))
+    for c in range(2):
+        f0, f1 = pts[rows, jj, c], pts[rows, jj + 1, c]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            slope = (f1 - f0) / (x1 - x0)
+            r = slope * (q - x0) + f0
+            r = np.where(np.isnan(r), slope * (q - x1) + f1, r)
+        r = np.where(np.isnan(r) & (f0 == f1), f0, r)
+        r = np.where(q == x0, f0, r)  # an exact knot
+        f_first, f_last = pts[rows[:, 0], 0, c][:, None], pts[rows, last, c]
+        r = np.where((j >= last) | (q > end[:, None]), f_last, r)
+        res[..., c] = np.where(q < 0.0, f_first, r)
+    out[ok] = res
+    return out
 
 
 def resample_polyline(points: np.ndarray, n: int) -> np.ndarray:
@@ -441,12 +560,18 @@ def scene_arrays(scene: Scene, cfg: BatchConfig) -> dict[str, np.ndarray]:
     lmask = np.zeros(cfg.max_lanes, bool)
     lattr = np.zeros((cfg.max_lanes, 4), np.float32)
     if scene.lanes:
-        local = [to_frame(ln.centerline, origin, yaw) for ln in scene.lanes]
-        dist = np.array([np.min(np.linalg.norm(c, axis=-1)) for c in local])
+        # every centerline in the focal frame at once; a lane's distance is its nearest point
+        counts = np.array([len(ln.centerline) for ln in scene.lanes])
+        starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
+        local = to_frame(np.concatenate([ln.centerline for ln in scene.lanes]), origin, yaw)
+        dist = np.minimum.reduceat(np.linalg.norm(local, axis=-1), starts)
         order = [k for k in np.argsort(dist, kind="stable") if dist[k] <= cfg.lane_radius]
-        for j, k in enumerate(order[: cfg.max_lanes]):
+        order = order[: cfg.max_lanes]
+        if order:
+            lanes[: len(order)] = resample_polylines(
+                [local[starts[k]: starts[k] + counts[k]] for k in order], cfg.lane_points)
+        for j, k in enumerate(order):
             ln = scene.lanes[k]
-            lanes[j] = resample_polyline(local[k], cfg.lane_points)
             lmask[j] = True
             lattr[j] = (ln.is_intersection, ln.turn_direction == "left",
                         ln.turn_direction == "right", ln.turn_direction == "straight")
@@ -497,6 +622,6 @@ def iter_batches(ds: SceneDataset | Sequence[Scene], batch_size: int, cfg: Batch
     idx = list(range(len(ds))) if indices is None else list(indices)
     for k in range(0, len(idx), batch_size):
         chunk = idx[k: k + batch_size]
-        scenes = [ds[i] for i in chunk]
+        scenes = ds.scenes(chunk) if isinstance(ds, SceneDataset) else [ds[i] for i in chunk]
         toks = None if tokens_fn is None else [tokens_fn(i) for i in chunk]
         yield collate(scenes, cfg, toks)

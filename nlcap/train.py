@@ -172,8 +172,7 @@ class TokenSource:
                 raise ValueError(f"{ds.path}: no descriptions; run `nlcap annotate {ds.path}` first "
                                  "(or pass captions for the natural vocabulary)")
             meta_rows = ds.column("descriptions")
-        for i in range(len(ds)):
-            s = ds[i]
+        for i, s in enumerate(ds):
             sel = select_agents(s, max_agents)
             if by_key is None:
                 per_agent = meta_rows[i] or []
@@ -240,7 +239,7 @@ class ArrayCache:
             toks = None if tokens is None else [tokens.ids(i) for i in chunk]
             if toks is not None and all(t is None for t in toks):
                 toks = [np.zeros((1, tokens.m), np.int64)] + toks[1:]  # keep the columns
-            parts.append(collate([ds[i] for i in chunk], bcfg, toks))
+            parts.append(collate(ds.scenes(chunk), bcfg, toks))
         self.indices = idx
         self.fields: dict[str, torch.Tensor | None] = {}
         for f in dataclasses.fields(Batch):

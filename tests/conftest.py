@@ -73,3 +73,57 @@ def sim_dataset(tmp_path_factory):
     out = tmp_path_factory.mktemp("sim") / "ds"
     simulate_dataset(SimConfig(scenes=60, seed=3, windows_per_chunk=30, sim_seconds=90), out)
     return out
+
+
+def assert_same_scenes(got, want) -> None:
+    """Two lists of Scenes are the same field by field, with the same types, dtypes and
+    shapes, arrays read-only (the column-wise dataset decoder against the row-wise one)."""
+    import dataclasses
+
+    assert len(got) == len(want)
+    for a, b in zip(got, want):
+        for f in dataclasses.fields(a):
+            x, y = getattr(a, f.name), getattr(b, f.name)
+            if f.name == "lanes":
+                assert type(x) is tuple and len(x) == len(y), (a.scenario_id, "lanes")
+                for la, lb in zip(x, y):
+                    assert la == lb, (a.scenario_id, la.id, lb.id)
+                    for g in dataclasses.fields(la):
+                        u, v = getattr(la, g.name), getattr(lb, g.name)
+                        assert type(u) is type(v), (a.scenario_id, la.id, g.name)
+                        if isinstance(u, tuple):
+                            assert all(type(e) is str for e in u)
+                    assert la.centerline.dtype == np.float32 and la.centerline.shape == \
+                        lb.centerline.shape and not la.centerline.flags.writeable
+            elif isinstance(x, np.ndarray):
+                assert x.dtype == y.dtype and x.shape == y.shape, (a.scenario_id, f.name)
+                assert np.array_equal(x, y) and not x.flags.writeable, (a.scenario_id, f.name)
+            else:
+                assert type(x) is type(y) and x == y, (a.scenario_id, f.name, x, y)
+
+
+def assert_lane_arrays_as_plain(scene, cfg) -> None:
+    """:func:`nlcap.data.scene_arrays`' lane arrays equal, bit for bit, those of the plain
+    per-lane loop it replaced (each lane into the frame, its nearest point, one
+    :func:`resample_polyline` per kept lane)."""
+    from nlcap.data import resample_polyline, scene_arrays
+    from nlcap.scene import to_frame
+
+    origin, yaw = scene.frame()
+    lanes = np.zeros((cfg.max_lanes, cfg.lane_points, 2), np.float32)
+    lmask = np.zeros(cfg.max_lanes, bool)
+    lattr = np.zeros((cfg.max_lanes, 4), np.float32)
+    if scene.lanes:
+        local = [to_frame(ln.centerline, origin, yaw) for ln in scene.lanes]
+        dist = np.array([np.min(np.linalg.norm(c, axis=-1)) for c in local])
+        order = [k for k in np.argsort(dist, kind="stable") if dist[k] <= cfg.lane_radius]
+        for j, k in enumerate(order[: cfg.max_lanes]):
+            ln = scene.lanes[k]
+            lanes[j] = resample_polyline(local[k], cfg.lane_points)
+            lmask[j] = True
+            lattr[j] = (ln.is_intersection, ln.turn_direction == "left",
+                        ln.turn_direction == "right", ln.turn_direction == "straight")
+    got = scene_arrays(scene, cfg)
+    for name, want in (("lanes", lanes), ("lane_mask", lmask), ("lane_attr", lattr)):
+        assert got[name].dtype == want.dtype and np.array_equal(got[name], want), \
+            (scene.scenario_id, name)

@@ -4,9 +4,9 @@ import numpy as np
 import pytest
 
 from nlcap.data import (BatchConfig, DatasetError, add_columns, collate, load_scenes,
-                        resample_polyline, select_agents, write_scenes)
+                        resample_polyline, resample_polylines, select_agents, write_scenes)
 from nlcap.scene import from_frame
-from conftest import make_scene
+from conftest import assert_lane_arrays_as_plain, assert_same_scenes, make_scene
 
 
 def _same(a, b):
@@ -28,6 +28,85 @@ def test_save_load_round_trip(tmp_path):
     _same(ds[-1], scenes[-1])
     assert ds.verify() == summary["fingerprint"]
     assert ds.info()["agents"] == sum(s.n_agents for s in scenes)
+
+
+def test_columnwise_decoder_gives_the_rowwise_scenes(sim_dataset, tmp_path):
+    """``SceneDataset.scenes`` (and iteration, which uses it) decodes column by column from
+    Arrow; it must give exactly the Scenes that row-by-row indexing gives, in the order
+    asked for, on SUMO's lanes (junction lanes, missing neighbours) and on test scenes with
+    and without lanes."""
+    write_scenes([make_scene(i, n_agents=1 + i % 4, lanes=bool(i % 3)) for i in range(9)],
+                 tmp_path / "ds")
+    for ds in (load_scenes(sim_dataset), load_scenes(tmp_path / "ds")):
+        n = len(ds)
+        rows = [ds[i] for i in range(n)]
+        assert_same_scenes(ds.scenes(range(n)), rows)
+        assert_same_scenes(list(ds), rows)
+        order = [n - 1, 0, -1, 2, 2]
+        assert_same_scenes(ds.scenes(order), [rows[i] for i in order])
+        assert ds.scenes([]) == []
+        with pytest.raises(IndexError, match=f"scene index {n} outside"):
+            ds.scenes([0, n])
+        assert ds.column("scenario_id") == [s.scenario_id for s in rows]
+    assert any(ln.left_neighbor is None for s in rows[:3] for ln in s.lanes)
+
+
+def test_resample_polylines_is_resample_polyline_to_the_bit():
+    rng = np.random.default_rng(0)
+    polys = []
+    for _ in range(400):
+        p = np.cumsum(rng.normal(0, 3, (int(rng.integers(2, 30)), 2)), 0)
+        if rng.random() < 0.3:  # repeated points: zero-length segments
+            r = int(rng.integers(0, len(p)))
+            p[r: r + 3] = p[r]
+        if rng.random() < 0.05:  # a polyline of one repeated point
+            p[:] = p[0]
+        polys.append(p.astype(np.float32))
+    polys.append(np.array([[1.0, 2.0], [1.0, 2.0]], np.float32))
+    for n in (1, 2, 10):
+        want = np.stack([resample_polyline(p, n) for p in polys])
+        got = resample_polylines(polys, n)
+        assert got.dtype == want.dtype and np.array_equal(got, want), n
+
+
+def test_lane_arrays_are_the_plain_loops(sim_dataset):
+    """collate's lanes (all centerlines into the frame at once, one resampling of the kept
+    lanes) against the per-lane loop, for SUMO's lanes and settings that keep few, many or
+    no lanes."""
+    ds = load_scenes(sim_dataset)
+    cfgs = (BatchConfig(), BatchConfig(max_lanes=3, lane_points=2),
+            BatchConfig(max_lanes=64, lane_points=7, lane_radius=15.0),
+            BatchConfig(lane_radius=0.0))
+    for cfg in cfgs:
+        for s in ds.scenes(range(len(ds))):
+            assert_lane_arrays_as_plain(s, cfg)
+    assert_lane_arrays_as_plain(make_scene(0, lanes=False), BatchConfig())
+
+
+def test_lanes_from_columns_are_checked_like_the_constructor():
+    from nlcap.scene import Lane, SceneError
+
+    pts = np.array([0, 0, 1, 0, 1, 0, 2, 0, 3, 1], np.float32)
+    cols = dict(ids=["a", "b"], is_intersection=[False, True], turn_direction=["none", "left"],
+                predecessors=[[], ["a"]], successors=[["b"], None],
+                left_neighbor=[None, "a"], right_neighbor=["b", None])
+    a, b = Lane.many(points=pts, offsets=[0, 4, 10], **cols)
+    assert a == Lane("a", [[0, 0], [1, 0]], successors=("b",), right_neighbor="b",
+                     turn_direction="none")
+    assert b == Lane("b", [[1, 0], [2, 0], [3, 1]], True, "left", ("a",), (), "a")
+    assert b.centerline.dtype == np.float32 and not b.centerline.flags.writeable
+    # the errors the constructor gives, naming the lane
+    for offsets, p, kw, match in (
+            ([0, 2, 10], pts, {}, "lane 'a': centerline must be \\[P>=2, 2\\], got \\(1, 2\\)"),
+            ([0, 4, 9], pts, {}, "lane 'b': centerline must be .* got 5 values"),
+            ([0, 4, 10], np.where(np.arange(10) == 7, np.nan, pts), {}, "lane 'b': .*NaN"),
+            ([0, 4, 10], pts, {"turn_direction": ["none", "sideways"]},
+             "lane 'b': turn_direction 'sideways'")):
+        with pytest.raises(SceneError, match=match):
+            Lane.many(points=p, offsets=offsets, **{**cols, **kw}, where="x: ")
+    with pytest.raises(SceneError, match="centerline must be"):
+        Lane("a", [[0, 0]])
+    assert Lane.many([], pts, [0], [], [], [], [], [], []) == []
 
 
 def test_write_refuses_existing_and_is_atomic(tmp_path):

@@ -47,6 +47,14 @@ def test_sample_on_real_scenes(source, sumo_run, tmp_path, capsys):
     capsys.readouterr()
     ds = load_scenes(data)
     assert len(ds) >= 1 and ds.info()["dt"] == pytest.approx(0.1)
+    # the column-wise decoder gives the row-wise scenes on real lanes too
+    from conftest import assert_lane_arrays_as_plain, assert_same_scenes
+
+    assert_same_scenes(ds.scenes(range(len(ds))), [ds[i] for i in range(len(ds))])
+    from nlcap.data import BatchConfig
+
+    for s in ds:  # and collate's lanes are those of the plain per-lane loop
+        assert_lane_arrays_as_plain(s, BatchConfig())
     scene = ds[0]
     assert scene.lanes, f"{source}: the converted scene has no lanes"
     png = tmp_path / "sample.png"
