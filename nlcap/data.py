@@ -332,7 +332,7 @@ class SceneDataset(Sequence[Scene]):
         """The scenes at ``indices`` (in that order): the same Scenes as ``[self[i] for i in
         indices]``, decoded column by column from Arrow (numbers as array views, lanes built
         by :meth:`Lane.many`) instead of row by row through Python lists, several times
-        faster (``bench/speed_readers.py``, ``dataset_scenes_per_s``)."""
+        faster (``bench/speed_dataset.py``: ``dataset_scenes_per_s``)."""
         idx = [int(i) + len(self) if int(i) < 0 else int(i) for i in indices]
         for i in idx:
             if not 0 <= i < len(self):
