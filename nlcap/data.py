@@ -32,7 +32,7 @@ from typing import Any, Callable, Iterable, Iterator, Sequence
 
 import numpy as np
 
-from .scene import AGENT_TYPES, Lane, Scene, to_frame
+from .scene import AGENT_TYPES, Lane, Scene, SceneError, to_frame
 
 FORMAT_VERSION = 1
 SUMMARY_FILE = "nlcap.json"
@@ -112,9 +112,10 @@ def _list_column(tb, name: str):
     return col.offsets.to_numpy(), col.values.to_numpy(zero_copy_only=False)
 
 
-def _table_to_scenes(tb, where: str) -> list[Scene]:
+def _table_to_scenes(tb, where: str, rows: Sequence[int]) -> list[Scene]:
     """The scenes of the rows of an Arrow table of :func:`_features` (the same Scenes as
-    :func:`row_to_scene` of each row)."""
+    :func:`row_to_scene` of each row); ``rows`` are their indices in the dataset at
+    ``where``, which an error names with the scene."""
     n = tb.num_rows
     py = {k: tb.column(k).to_pylist() for k in ("scenario_id", "source", "dt", "n_past",
                                                  "n_agents", "n_steps", "focal", "track_ids",
@@ -130,30 +131,38 @@ def _table_to_scenes(tb, where: str) -> list[Scene]:
     cl_off, cl_val = cl.offsets.to_numpy(), cl.values.to_numpy(zero_copy_only=False)
     out = []
     for r in range(n):
-        a, t = int(py["n_agents"][r]), int(py["n_steps"][r])
-
-        def arr(name, dtype, shape):
-            o, v = arrays[name]
-            return np.asarray(v[o[r]:o[r + 1]], dtype).reshape(shape)
-
-        lo, hi = int(lane_off[r]), int(lane_off[r + 1])
-        sl = slice(lo, hi)
-        lanes_r = Lane.many(lane_py["id"][sl], cl_val, cl_off[lo:hi + 1],
-                            lane_py["is_intersection"][sl], lane_py["turn_direction"][sl],
-                            lane_py["predecessors"][sl], lane_py["successors"][sl],
-                            lane_py["left_neighbor"][sl], lane_py["right_neighbor"][sl],
-                            where=f"{where}: scene {py['scenario_id'][r]!r}: ")
-        meta = py["meta"][r]
-        out.append(Scene(
-            scenario_id=py["scenario_id"][r], source=py["source"][r], dt=py["dt"][r],
-            n_past=py["n_past"][r], track_ids=tuple(py["track_ids"][r]),
-            agent_types=tuple(py["agent_types"][r]),
-            positions=arr("positions", np.float32, (a, t, 2)),
-            heading=arr("heading", np.float32, (a, t)),
-            velocity=arr("velocity", np.float32, (a, t, 2)),
-            valid=arr("valid", bool, (a, t)), focal=py["focal"][r], lanes=tuple(lanes_r),
-            meta=json.loads(meta) if meta else {}))
+        try:
+            out.append(_scene_of_row(r, py, arrays, lane_off, lane_py, cl_off, cl_val))
+        except ValueError as e:  # a scene that breaks the contract, or a corrupt field
+            at = f"{where}: row {rows[r]}, scene {py['scenario_id'][r]!r}: {e}"
+            raise (SceneError(at) if isinstance(e, SceneError) else DatasetError(at)) from e
     return out
+
+
+def _scene_of_row(r, py, arrays, lane_off, lane_py, cl_off, cl_val) -> Scene:
+    """Row ``r`` of the columns :func:`_table_to_scenes` prepared."""
+    a, t = int(py["n_agents"][r]), int(py["n_steps"][r])
+
+    def arr(name, dtype, shape):
+        o, v = arrays[name]
+        return np.asarray(v[o[r]:o[r + 1]], dtype).reshape(shape)
+
+    lo, hi = int(lane_off[r]), int(lane_off[r + 1])
+    sl = slice(lo, hi)
+    lanes_r = Lane.many(lane_py["id"][sl], cl_val, cl_off[lo:hi + 1],
+                        lane_py["is_intersection"][sl], lane_py["turn_direction"][sl],
+                        lane_py["predecessors"][sl], lane_py["successors"][sl],
+                        lane_py["left_neighbor"][sl], lane_py["right_neighbor"][sl])
+    meta = py["meta"][r]
+    return Scene(
+        scenario_id=py["scenario_id"][r], source=py["source"][r], dt=py["dt"][r],
+        n_past=py["n_past"][r], track_ids=tuple(py["track_ids"][r]),
+        agent_types=tuple(py["agent_types"][r]),
+        positions=arr("positions", np.float32, (a, t, 2)),
+        heading=arr("heading", np.float32, (a, t)),
+        velocity=arr("velocity", np.float32, (a, t, 2)),
+        valid=arr("valid", bool, (a, t)), focal=py["focal"][r], lanes=tuple(lanes_r),
+        meta=json.loads(meta) if meta else {})
 
 
 def row_to_scene(r: dict[str, Any]) -> Scene:
@@ -345,7 +354,7 @@ class SceneDataset(Sequence[Scene]):
         paused = gc.isenabled()
         gc.disable()
         try:
-            return _table_to_scenes(self.hf.with_format("arrow")[idx], str(self.path))
+            return _table_to_scenes(self.hf.with_format("arrow")[idx], str(self.path), idx)
         finally:
             if paused:
                 gc.enable()
@@ -434,7 +443,8 @@ def select_agents(scene: Scene, max_agents: int = 4) -> list[int]:
 
 
 def resample_polylines(polylines: Sequence[np.ndarray], n: int) -> np.ndarray:
-    """:func:`resample_polyline` of each ``[P_k, 2]`` polyline at once: ``[K, n, 2]``, the
+    """:func:`resample_polyline` of each ``[P_k, 2]`` polyline (P_k >= 2, as lanes have)
+    at once: ``[K, n, 2]``, the
     same numbers to the last bit (the arc lengths summed along each polyline in its own
     order, ``np.linspace``'s steps, and ``np.interp``'s segment choice, formula and
     fallbacks, written out over a padded ``[K, P_max]`` layout)."""

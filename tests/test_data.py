@@ -83,6 +83,28 @@ def test_lane_arrays_are_the_plain_loops(sim_dataset):
     assert_lane_arrays_as_plain(make_scene(0, lanes=False), BatchConfig())
 
 
+def test_columnwise_decoder_names_the_bad_record(tmp_path):
+    """A row that breaks the scene contract, or a corrupt field, is reported with the
+    dataset, the row and the scene (the decoder is given a table edited with pyarrow, as a
+    damaged file would read)."""
+    import pyarrow as pa
+
+    from nlcap.data import _table_to_scenes
+    from nlcap.scene import SceneError
+
+    write_scenes([make_scene(i) for i in range(3)], tmp_path / "ds")
+    tb = load_scenes(tmp_path / "ds").hf.with_format("arrow")[[0, 1, 2]]
+    steps = tb.column("n_steps").to_pylist()
+    bad = tb.set_column(tb.schema.get_field_index("n_steps"), "n_steps",
+                        pa.array(steps[:1] + [steps[1] + 1] + steps[2:], pa.int32()))
+    with pytest.raises(DatasetError, match="ds: row 8, scene 'test-1': cannot reshape"):
+        _table_to_scenes(bad, "ds", [7, 8, 9])
+    foc = tb.schema.get_field_index("focal")
+    bad = tb.set_column(foc, "focal", pa.array([0, 0, 7], pa.int32()))
+    with pytest.raises(SceneError, match="ds: row 2, scene 'test-2': .*focal index 7"):
+        _table_to_scenes(bad, "ds", [0, 1, 2])
+
+
 def test_lanes_from_columns_are_checked_like_the_constructor():
     from nlcap.scene import Lane, SceneError
 
