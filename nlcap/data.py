@@ -359,6 +359,27 @@ class SceneDataset(Sequence[Scene]):
             if paused:
                 gc.enable()
 
+    def agent_slots(self, max_agents: int = 4) -> list[tuple[str, tuple[str, ...], list[int]]]:
+        """For every scene, ``(scenario_id, track_ids, select_agents(scene, max_agents))``,
+        read from the few columns the selection needs (no Scene is built, so nothing else is
+        checked: a scene that breaks the contract is reported where it is read whole)."""
+        tb = self.hf.with_format("arrow").select_columns(
+            ["scenario_id", "track_ids", "n_past", "n_agents", "n_steps", "focal", "positions",
+             "valid"])
+        out = []
+        for k in range(0, len(self), 4096):
+            part = tb[k: k + 4096]
+            py = {c: part.column(c).to_pylist() for c in ("scenario_id", "track_ids", "n_past",
+                                                          "n_agents", "n_steps", "focal")}
+            (po, pv), (vo, vv) = _list_column(part, "positions"), _list_column(part, "valid")
+            for r in range(part.num_rows):
+                a, t, t0 = py["n_agents"][r], py["n_steps"][r], py["n_past"][r] - 1
+                pos = np.asarray(pv[po[r]:po[r + 1]], np.float32).reshape(a, t, 2)[:, t0]
+                val = np.asarray(vv[vo[r]:vo[r + 1]], bool).reshape(a, t)[:, t0]
+                out.append((py["scenario_id"][r], tuple(py["track_ids"][r]),
+                            _select(py["focal"][r], val, pos, max_agents)))
+        return out
+
     def row(self, i: int) -> dict[str, Any]:
         return self.hf[int(i)]
 
@@ -434,10 +455,14 @@ def select_agents(scene: Scene, max_agents: int = 4) -> list[int]:
     nearest first (ties by index). Agent tokens ``Agent#k`` refer to slot k (1-based) here.
     """
     t0 = scene.n_past - 1
-    f = scene.focal
-    others = [i for i in range(scene.n_agents) if i != f and scene.valid[i, t0]]
-    d = np.linalg.norm(scene.positions[others, t0] - scene.positions[f, t0], axis=-1) \
-        if others else np.zeros(0)
+    return _select(scene.focal, scene.valid[:, t0], scene.positions[:, t0], max_agents)
+
+
+def _select(f: int, valid_t0: np.ndarray, pos_t0: np.ndarray, max_agents: int) -> list[int]:
+    """:func:`select_agents` from the focal index, who is valid at t = 0 ``[A]`` and the
+    positions then ``[A, 2]`` (float32, as a Scene holds them)."""
+    others = [i for i in range(len(valid_t0)) if i != f and valid_t0[i]]
+    d = np.linalg.norm(pos_t0[others] - pos_t0[f], axis=-1) if others else np.zeros(0)
     order = [others[k] for k in np.argsort(d, kind="stable")]
     return [f] + order[: max_agents - 1]
 

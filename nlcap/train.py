@@ -29,7 +29,7 @@ from typing import Any, Sequence
 import numpy as np
 import torch
 
-from .data import Batch, BatchConfig, SceneDataset, collate, load_scenes, select_agents
+from .data import Batch, BatchConfig, SceneDataset, collate, load_scenes
 
 SPLITS = ("train", "val", "test")
 
@@ -172,15 +172,14 @@ class TokenSource:
                 raise ValueError(f"{ds.path}: no descriptions; run `nlcap annotate {ds.path}` first "
                                  "(or pass captions for the natural vocabulary)")
             meta_rows = ds.column("descriptions")
-        for i, s in enumerate(ds):
-            sel = select_agents(s, max_agents)
+        for i, (sid, tracks, sel) in enumerate(ds.agent_slots(max_agents)):
             if by_key is None:
                 per_agent = meta_rows[i] or []
                 slots = [list(per_agent[a]) if a < len(per_agent) and per_agent[a] else []
                          for a in sel]
                 refs = [[w] if w else [] for w in slots]
             else:
-                refs = [by_key.get((s.scenario_id, s.track_ids[a]), []) for a in sel]
+                refs = [by_key.get((sid, tracks[a]), []) for a in sel]
                 slots = [r[0] if r else [] for r in refs]
             self.words.append(slots if any(slots) else None)
             self.all_refs.append(refs)

@@ -48,6 +48,9 @@ def test_columnwise_decoder_gives_the_rowwise_scenes(sim_dataset, tmp_path):
         with pytest.raises(IndexError, match=f"scene index {n} outside"):
             ds.scenes([0, n])
         assert ds.column("scenario_id") == [s.scenario_id for s in rows]
+        for m in (1, 4, 9):  # the selection from its few columns, no Scene built
+            assert ds.agent_slots(m) == [(s.scenario_id, s.track_ids, select_agents(s, m))
+                                         for s in rows]
     assert any(ln.left_neighbor is None for s in rows[:3] for ln in s.lanes)
 
 
