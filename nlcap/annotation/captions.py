@@ -218,52 +218,25 @@ def _dup_key(sid: str, tid: str, caption: str) -> tuple[str, str, str]:
 
 
 class _SceneIndex:
-    """scenario_id -> (row, track ids) of a scene dataset, with lazily computed agent slots
-    (fetched in chunks of consecutive rows: captions files usually follow scene order)."""
-
-    CHUNK = 256
+    """scenario_id -> row, track ids and agent slots (the slot of each scene agent in
+    ``select_agents``, -1 if not selected) of a scene dataset; the first row of an id counts.
+    Read from the few columns the selection needs (:meth:`SceneDataset.agent_slots`)."""
 
     def __init__(self, scenes, max_agents: int):
-        self.ds = scenes
-        self.max_agents = max_agents
-        hf = scenes.hf
-        if getattr(hf, "_indices", None) is not None:  # a selected / shuffled view
-            hf = hf.flatten_indices()
-        table = hf.data  # the Arrow table: much faster than row access for whole columns
-        ids = table.column("scenario_id").to_pylist()
-        tracks = table.column("track_ids").to_pylist()
         self.row: dict[str, int] = {}
-        for i, sid in enumerate(ids):
-            self.row.setdefault(sid, i)
-        self.tracks = {sid: tracks[i] for sid, i in self.row.items()}
-        self._ids = ids
-        self._light = hf.select_columns(["scenario_id", "source", "dt", "n_past", "n_agents",
-                                         "n_steps", "focal", "track_ids", "agent_types",
-                                         "positions", "heading", "velocity", "valid"])
-        self._slots: dict[int, list[int]] = {}
+        self.tracks: dict[str, list[str]] = {}
+        self._slots: dict[str, list[int]] = {}
+        for i, (sid, tracks, sel) in enumerate(scenes.agent_slots(max_agents)):
+            if sid in self.row:
+                continue
+            self.row[sid], self.tracks[sid] = i, list(tracks)
+            sl = [-1] * len(tracks)
+            for slot, agent in enumerate(sel):
+                sl[agent] = slot
+            self._slots[sid] = sl
 
     def slots(self, sid: str) -> list[int]:
-        i = self.row[sid]
-        s = self._slots.get(i)
-        if s is None:
-            from ..data import row_to_scene, select_agents
-
-            a = i - i % self.CHUNK
-            b = min(a + self.CHUNK, len(self._ids))
-            batch = self._light[a:b]
-            keys = list(batch)
-            for k in range(b - a):
-                if a + k in self._slots:
-                    continue
-                r = {key: batch[key][k] for key in keys}
-                r["lanes"], r["meta"] = [], ""
-                scene = row_to_scene(r)
-                sl = [-1] * scene.n_agents
-                for slot, agent in enumerate(select_agents(scene, self.max_agents)):
-                    sl[agent] = slot
-                self._slots[a + k] = sl
-            s = self._slots[i]
-        return s
+        return self._slots[sid]
 
 
 def import_captions(csv_path: str | os.PathLike, scenes=None, *, max_chars: int = MAX_CHARS,
