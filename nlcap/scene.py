@@ -94,29 +94,28 @@ class Lane:
              is_intersection: Sequence[bool], turn_direction: Sequence[str],
              predecessors: Sequence[Sequence[str] | None],
              successors: Sequence[Sequence[str] | None],
-             left_neighbor: Sequence[str | None], right_neighbor: Sequence[str | None],
-             where: str = "") -> list["Lane"]:
+             left_neighbor: Sequence[str | None], right_neighbor: Sequence[str | None]
+             ) -> list["Lane"]:
         """L lanes from columns, as the dataset reader holds them: ``points`` is every
         centerline's flat x, y values one after another and lane k owns
         ``points[offsets[k]:offsets[k + 1]]``. The same lanes and the same checks as L calls
         of the constructor, run once over all of them (a dataset of many scenes spends most
         of its loading time constructing lanes one by one otherwise); the centerlines are
-        read-only views of one float32 copy of ``points``. ``where`` prefixes errors (e.g.
-        the scene)."""
+        read-only views of one float32 copy of ``points``."""
         offsets = np.asarray(offsets, np.int64)
         n = len(offsets) - 1
         counts = np.diff(offsets)
         for k in np.nonzero((counts < 4) | (counts % 2 != 0))[0][:1]:
             got = (int(counts[k]) // 2, 2) if counts[k] % 2 == 0 else f"{int(counts[k])} values"
-            raise SceneError(f"{where}lane {ids[k]!r}: centerline must be [P>=2, 2], got {got}")
-        flat = np.array(points[offsets[0]:offsets[-1]] if n else points[:0], np.float32)
+            raise SceneError(f"lane {ids[k]!r}: centerline must be [P>=2, 2], got {got}")
+        flat = np.array(points[offsets[0]:offsets[-1]], np.float32)
         bad = np.nonzero(~np.isfinite(flat))[0]
         if len(bad):
             k = int(np.searchsorted(offsets, bad[0] + offsets[0], side="right")) - 1
-            raise SceneError(f"{where}lane {ids[k]!r}: centerline has NaN or infinite points")
+            raise SceneError(f"lane {ids[k]!r}: centerline has NaN or infinite points")
         for k, t in enumerate(turn_direction):
             if t not in TURN_DIRECTIONS:
-                raise SceneError(f"{where}lane {ids[k]!r}: turn_direction {t!r} not in "
+                raise SceneError(f"lane {ids[k]!r}: turn_direction {t!r} not in "
                                  f"{TURN_DIRECTIONS}")
         flat.setflags(write=False)
         b = ((offsets - offsets[0]) // 2).tolist()  # point bounds of each lane

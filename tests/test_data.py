@@ -128,7 +128,7 @@ def test_lanes_from_columns_are_checked_like_the_constructor():
             ([0, 4, 10], pts, {"turn_direction": ["none", "sideways"]},
              "lane 'b': turn_direction 'sideways'")):
         with pytest.raises(SceneError, match=match):
-            Lane.many(points=p, offsets=offsets, **{**cols, **kw}, where="x: ")
+            Lane.many(points=p, offsets=offsets, **{**cols, **kw})
     with pytest.raises(SceneError, match="centerline must be"):
         Lane("a", [[0, 0]])
     assert Lane.many([], pts, [0], [], [], [], [], [], []) == []
