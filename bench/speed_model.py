@@ -133,7 +133,7 @@ def _bench_batch(n_scenes: int, lo: int = 0, hi: int | None = None):
     return vocab, cfg, collate(scenes[lo:hi], cfg.batch_config(), toks[lo:hi])
 
 
-def _trainer_model(vocab):
+def _trainer_model(vocab, decoder: str = "ours"):
     """The model as ``nlcap train`` builds it by default (teacher forcing 0.9, description
     dropout 0.1, dropout 0.2), seeded."""
     import torch
@@ -141,7 +141,7 @@ def _trainer_model(vocab):
     from nlcap.train import TrainConfig, make_model
 
     torch.manual_seed(0)
-    return make_model(TrainConfig(data="-", out="-", decoder="ours"), vocab, None)
+    return make_model(TrainConfig(data="-", out="-", decoder=decoder), vocab, None)
 
 
 def _ddp_rank(per_rank: int, reps: int, trainer_defaults: bool = False) -> None:

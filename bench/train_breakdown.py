@@ -67,16 +67,15 @@ def _model(batch_scenes: int, variant: str, trainer_defaults: bool):
     description dropout 0.1, dropout 0.2)."""
     import torch
 
-    from speed_model import _bench_batch
+    from speed_model import _bench_batch, _trainer_model
 
     from nlcap.model import NlcapModel
-    from nlcap.train import TrainConfig, make_model
 
     vocab, cfg, batch = _bench_batch(batch_scenes)
-    torch.manual_seed(0)
     if trainer_defaults:
-        model = make_model(TrainConfig(data="-", out="-", decoder=variant), vocab, None)
+        model = _trainer_model(vocab, variant)
     else:
+        torch.manual_seed(0)
         model = NlcapModel(type(cfg).for_vocabulary(vocab, variant), vocab=vocab)
     return model.train(), batch
 
