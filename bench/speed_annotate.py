@@ -18,6 +18,10 @@ run long enough). Figures, in trajectories (agents) per second:
 ``annotate_nomap_trajectories_per_cpu_s``  the same per CPU second
 ``annotate_load_scenes_per_s``          reading scenes back from the Arrow dataset (for
                                         scale: ``nlcap annotate`` is bounded by this)
+``annotate_dataset_trajectories_per_s``  what ``nlcap annotate`` does: read the scenes from
+                                        the Arrow dataset and label them, one process
+``annotate_dataset_trajectories_per_s_workers``  the same with ``workers`` forked processes
+                                        that each read and label batches of rows
 ``annotate_load_avg_1min``              the machine's 1-minute load average when the timing
                                         ended (on a shared machine: how far to trust wall clock)
 """
@@ -77,6 +81,9 @@ def run(quick: bool) -> dict[str, float]:
         write_scenes(scenes, Path(d) / "ds")
         ds = load_scenes(Path(d) / "ds")
         tl = _best(lambda: list(ds), 2)
+        tdn = sum(s.n_agents for s in scenes)
+        td1 = _best(lambda: syn.annotate_dataset(ds, cfg, batch=512), 2)
+        tdw = _best(lambda: syn.annotate_dataset(ds, cfg, workers=workers, batch=512), 2)
     return {
         "annotate_trajectories_per_s": round(agents / tw, 1),
         "annotate_trajectories_per_s_1core": round(agents / t1, 1),
@@ -85,6 +92,8 @@ def run(quick: bool) -> dict[str, float]:
         "annotate_nomap_trajectories_per_s": round(agents / tn, 1),
         "annotate_nomap_trajectories_per_cpu_s": round(agents / cn, 1),
         "annotate_load_scenes_per_s": round(len(scenes) / tl, 1),
+        "annotate_dataset_trajectories_per_s": round(tdn / td1, 1),
+        "annotate_dataset_trajectories_per_s_workers": round(tdn / tdw, 1),
         "annotate_workers": float(workers),
         "annotate_load_avg_1min": round(os.getloadavg()[0], 2) if hasattr(os, "getloadavg")
         else -1.0,

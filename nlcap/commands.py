@@ -47,7 +47,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--scenes", type=positive_int, default=1500)
     p.add_argument("--epochs", type=positive_int, default=10)
     p.add_argument("--seed", type=nonneg_int, default=0)
-    p.add_argument("--workers", type=positive_int, default=2)
+    p.add_argument("--workers", type=positive_int, default=2,
+                   help="processes that simulate and annotate (default 2)")
     p.add_argument("--no-progress", dest="progress", action="store_false",
                    help="no progress bars")
     p.set_defaults(func=cmd_demo)
@@ -166,7 +167,7 @@ def cmd_demo(a: argparse.Namespace) -> int:
                       titles=[f"{ds[i].scenario_id} [{kinds[i]}]" for i in picks])
     print(f"wrote {png} (lanes grey, past solid, future dashed)")
     step(2, "label every agent's future with the synthetic language -> column 'descriptions'")
-    _ok(nlcap(["annotate", str(data), "--seed", seed]))
+    _ok(nlcap(["annotate", str(data), "--seed", seed, "--workers", str(a.workers)]))
     step(3, f"write English captions (machine-written from SUMO's record, 2 per agent) and "
             f"import them -> {caps}")
     _ok(nlcap(["captions", "write", str(data), "--out", str(fresh(csv)), "--seed", seed,

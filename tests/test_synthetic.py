@@ -610,6 +610,64 @@ def test_cli_annotate_and_stats(tmp_path, capsys):
     assert main(["annotate", str(tmp_path / "missing")]) == 1
 
 
+def test_annotate_dataset_is_annotate_for_any_workers_and_batch(sim_dataset, tmp_path, capsys):
+    """Reading and labelling in forked workers, a batch of rows at a time, gives what
+    :func:`annotate` gives on the whole list; so does ``nlcap annotate --workers``."""
+    import shutil
+
+    from nlcap.cli import main
+    from nlcap.data import load_scenes
+
+    ds = load_scenes(sim_dataset)
+    want = annotate(list(ds), seed=3)
+    seen = []
+    for workers, batch in ((1, 2048), (1, 7), (2, 7), (3, 16), (2, 4096)):
+        got = syn.annotate_dataset(ds, seed=3, workers=workers, batch=batch,
+                                   progress=seen.append)
+        assert got.descriptions == want.descriptions, (workers, batch)
+        assert got.reasons == want.reasons and got.has_map == want.has_map
+        assert seen[-1] == len(ds)
+    assert seen[1:10] == [7, 14, 21, 28, 35, 42, 49, 56, 60]  # one call per batch, in order
+    d = tmp_path / "ds"
+    shutil.copytree(sim_dataset, d)
+    assert main(["annotate", str(d), "--seed", "3", "--workers", "2"]) == 0
+    capsys.readouterr()
+    assert load_scenes(d).column("descriptions") == want.descriptions
+    with pytest.raises(SystemExit) as e:  # argparse: not a worker count
+        main(["annotate", str(d), "--workers", "0"])
+    assert e.value.code == 2 and "--workers: expected a positive integer" in \
+        capsys.readouterr().err
+
+
+class _BadRowDataset:
+    """A dataset whose row 9 cannot be read (as the Arrow decoder reports one)."""
+
+    def __init__(self, scenes):
+        self._scenes = scenes
+
+    def __len__(self):
+        return len(self._scenes)
+
+    def scenes(self, rows):
+        from nlcap.scene import SceneError
+
+        rows = list(rows)
+        if 9 in rows:
+            raise SceneError("ds: row 9, scene 'x': focal index 7 outside 0..1")
+        return [self._scenes[r] for r in rows]
+
+
+@pytest.mark.parametrize("workers", [1, 2])
+def test_annotate_dataset_reports_the_row_it_cannot_read(workers):
+    from nlcap.scene import SceneError
+
+    ds = _BadRowDataset(many_scenes(12))
+    with pytest.raises(SceneError, match="ds: row 9, scene 'x'"):
+        syn.annotate_dataset(ds, workers=workers, batch=4)
+    with pytest.raises(ValueError, match="batch must be >= 1"):
+        syn.annotate_dataset(ds, batch=0)
+
+
 # ------------------------------------------------------------------------ real samples
 REAL_SOURCES = [("argoverse2", "argoverse2"), ("womd", "womd"), ("scenarionet", "scenarionet")]
 

@@ -1,6 +1,6 @@
 """``nlcap annotate`` and ``nlcap stats``: the synthetic language on a dataset.
 
-``nlcap annotate DIR [--seed S] [--config FILE.json|.yaml] [--json]`` labels every agent of
+``nlcap annotate DIR [--seed S] [--config FILE.json|.yaml] [--workers K] [--json]`` labels every agent of
 every scene with :mod:`nlcap.annotation.synthetic` and stores the result with the dataset
 (atomically) as the column ``descriptions``: per scene, a list over ALL scene agents (in
 ``scene.track_ids`` order) of a list of content-token strings (no ``<bos>``/``<eos>``; an
@@ -23,7 +23,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from ..cli import CommandError, UsageError, nonneg_int, open_dataset
+from ..cli import CommandError, UsageError, nonneg_int, open_dataset, positive_int
 
 COLUMN = "descriptions"
 SUMMARY_KEY = "synthetic"
@@ -43,6 +43,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--config", type=Path, default=None,
                    help="JSON or YAML file overriding SyntheticConfig fields (SI units)")
     p.add_argument("--no-lanes", action="store_true", help="do not produce lane tokens")
+    p.add_argument("--workers", type=positive_int, default=1, metavar="K",
+                   help="processes that read and label scenes in parallel (POSIX; the "
+                        "output is the same for any value; default 1)")
     p.add_argument("--json", action="store_true", help="print the stats as JSON")
     p.set_defaults(func=cmd_annotate)
 
@@ -90,42 +93,24 @@ def load_config(path: Path | None, no_lanes: bool = False):
 def cmd_annotate(a: argparse.Namespace) -> int:
     from ..data import DatasetError, add_columns
     from ..scene import SceneError
-    from .synthetic import annotate, description_stats
+    from .synthetic import annotate_dataset, description_stats
 
     cfg = load_config(a.config, a.no_lanes)
     ds = open_dataset(a.dir)
-    descriptions: list[list[list[str]]] = []
-    reasons: list[list[int]] = []
-    has_map: list[bool] = []
-    batch = []
     show = sys.stderr.isatty()
 
-    def flush():
-        ann = annotate(batch, cfg, seed=a.seed)
-        descriptions.extend(ann.descriptions)
-        reasons.extend(ann.reasons)
-        has_map.extend(ann.has_map)
-        batch.clear()
+    def progress(done: int) -> None:
         if show:
-            print(f"\rannotated {len(descriptions)}/{len(ds)} scenes", end="", file=sys.stderr)
+            print(f"\rannotated {done}/{len(ds)} scenes", end="", file=sys.stderr)
 
-    it = iter(ds)
-    k = 0
-    while True:
-        try:
-            s = next(it)
-        except StopIteration:
-            break
-        except (SceneError, ValueError, KeyError) as e:
-            raise CommandError(f"{a.dir}: scene row {k} cannot be read: {e}") from None
-        batch.append(s)
-        k += 1
-        if len(batch) >= BATCH:
-            flush()
-    if batch:
-        flush()
+    try:
+        ann = annotate_dataset(ds, cfg, seed=a.seed, workers=a.workers, batch=BATCH,
+                               progress=progress)
+    except (SceneError, DatasetError) as e:  # they name the dataset, the row and the scene
+        raise CommandError(f"scene cannot be read: {e}") from None
     if show:
         print(file=sys.stderr)
+    descriptions, reasons, has_map = ann.descriptions, ann.reasons, ann.has_map
     stats = description_stats(descriptions, has_map, reasons)
     from datasets import Sequence, Value
 

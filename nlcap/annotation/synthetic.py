@@ -396,6 +396,66 @@ def annotate(scenes: Sequence[Scene] | Iterable[Scene], config: SyntheticConfig 
     return Annotation(desc, reasons, has_map, segs)
 
 
+_DS_STATE: tuple | None = None  # what forked dataset workers read (set only around a pool)
+
+
+def _dataset_job(rows: tuple[int, int]):
+    """Read rows ``[a, b)`` of the dataset and label them, in a forked worker."""
+    ds, cfg, seed = _DS_STATE  # type: ignore[misc]
+    ann = annotate(ds.scenes(range(*rows)), cfg, seed)
+    return ann.descriptions, ann.reasons, ann.has_map
+
+
+def annotate_dataset(ds, config: SyntheticConfig | None = None, seed: int = 0,
+                     workers: int = 1, batch: int = 2048, progress=None) -> Annotation:
+    """:func:`annotate` of every scene of a :class:`nlcap.data.SceneDataset`, read and
+    labelled ``batch`` rows at a time (memory: a batch of scenes per process; with workers,
+    the batches are made equal, a whole number for each worker, and no larger than
+    ``batch``).
+
+    With ``workers > 1`` (POSIX fork), forked processes each read their batches from the
+    memory-mapped table and label them, so reading is parallel too (for ``nlcap annotate``
+    it takes longer than labelling); the result does not depend on ``workers`` or
+    ``batch``. ``progress(done_scenes)`` is called after each batch. A scene that cannot be
+    read raises the dataset's error (it names the dataset, the row and the scene)."""
+    global _DS_STATE
+    cfg = config or SyntheticConfig()
+    if batch < 1:
+        raise ValueError(f"batch must be >= 1, got {batch}")
+    n = len(ds)
+    import multiprocessing as mp
+
+    w = max(1, workers) if "fork" in mp.get_all_start_methods() else 1
+    if w > 1 and n > 1:  # equal batches, a whole number per worker (however small the set)
+        k = -(-n // batch)
+        batch = -(-n // (-(-k // w) * w))
+    ranges = [(k, min(n, k + batch)) for k in range(0, n, batch)]
+    w = min(w, len(ranges))
+    out = Annotation([], [], [])
+
+    def add(part):
+        d, r, h = part
+        out.descriptions.extend(d)
+        out.reasons.extend(r)
+        out.has_map.extend(h)
+        if progress is not None:
+            progress(len(out.descriptions))
+
+    if w <= 1:
+        for rows in ranges:
+            ann = annotate(ds.scenes(range(*rows)), cfg, seed)
+            add((ann.descriptions, ann.reasons, ann.has_map))
+        return out
+    _DS_STATE = (ds, cfg, seed)
+    try:
+        with mp.get_context("fork").Pool(w) as pool:
+            for part in pool.imap(_dataset_job, ranges, chunksize=1):  # in order
+                add(part)
+    finally:
+        _DS_STATE = None
+    return out
+
+
 def description_ids(scene: Scene, descriptions: Sequence[Sequence[str]], vocab,
                     max_agents: int = 4, max_len: int = 10) -> np.ndarray:
     """``[len(select_agents(scene)), max_len]`` token ids in slot order (what
