@@ -152,7 +152,7 @@ def _scene_of_row(r, py, arrays, lane_off, lane_py, cl_off, cl_val) -> Scene:
     lanes_r = Lane.many(lane_py["id"][sl], cl_val, cl_off[lo:hi + 1],
                         lane_py["is_intersection"][sl], lane_py["turn_direction"][sl],
                         lane_py["predecessors"][sl], lane_py["successors"][sl],
-                        lane_py["left_neighbor"][sl], lane_py["right_neighbor"][sl])
+                        lane_py["left_neighbor"][sl], lane_py["right_neighbor"][sl], typed=True)
     meta = py["meta"][r]
     return Scene(
         scenario_id=py["scenario_id"][r], source=py["source"][r], dt=py["dt"][r],
@@ -354,7 +354,12 @@ class SceneDataset(Sequence[Scene]):
         paused = gc.isenabled()
         gc.disable()
         try:
-            return _table_to_scenes(self.hf.with_format("arrow")[idx], str(self.path), idx)
+            tb = self.hf.with_format("arrow")
+            # a run of consecutive rows is a slice of the table (its few chunks, no gather)
+            run = idx[-1] - idx[0] == len(idx) - 1 and all(
+                b == a + 1 for a, b in zip(idx, idx[1:]))
+            return _table_to_scenes(tb[idx[0]: idx[-1] + 1] if run else tb[idx], str(self.path),
+                                    idx)
         finally:
             if paused:
                 gc.enable()
@@ -418,6 +423,10 @@ def load_scenes(path: str | os.PathLike) -> SceneDataset:
     return SceneDataset(path)
 
 
+def _json_default(o: Any) -> Any:
+    return o.tolist() if hasattr(o, "tolist") else repr(o)
+
+
 def add_columns(path: str | os.PathLike, columns: dict[str, list[Any]],
                 summary_update: dict[str, Any] | None = None, features: dict | None = None) -> None:
     """Add (or replace) columns of a dataset in place, atomically (write beside, rename)."""
@@ -434,7 +443,11 @@ def add_columns(path: str | os.PathLike, columns: dict[str, list[Any]],
         if name in hf.column_names:
             hf = hf.remove_columns(name)
         feat = None if features is None else features.get(name)
-        hf = hf.add_column(name, values, feature=feat)
+        # the new fingerprint from the values' JSON (datasets would otherwise hash the column
+        # by pickling it with dill: 0.57 s for the 26,000-scene descriptions, against 0.03)
+        fp = hashlib.sha256(json.dumps([hf._fingerprint, name, values], default=_json_default)
+                            .encode()).hexdigest()[:32]
+        hf = hf.add_column(name, values, feature=feat, new_fingerprint=fp)
     tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.tmp-", dir=path.parent))
     try:
         hf.save_to_disk(str(tmp / "final"))

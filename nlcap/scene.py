@@ -32,6 +32,7 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
+import itertools
 import json
 from dataclasses import dataclass, field
 from typing import Any, Mapping, Sequence
@@ -94,14 +95,16 @@ class Lane:
              is_intersection: Sequence[bool], turn_direction: Sequence[str],
              predecessors: Sequence[Sequence[str] | None],
              successors: Sequence[Sequence[str] | None],
-             left_neighbor: Sequence[str | None], right_neighbor: Sequence[str | None]
-             ) -> list["Lane"]:
+             left_neighbor: Sequence[str | None], right_neighbor: Sequence[str | None],
+             typed: bool = False) -> list["Lane"]:
         """L lanes from columns, as the dataset reader holds them: ``points`` is every
         centerline's flat x, y values one after another and lane k owns
         ``points[offsets[k]:offsets[k + 1]]``. The same lanes and the same checks as L calls
         of the constructor, run once over all of them (a dataset of many scenes spends most
         of its loading time constructing lanes one by one otherwise); the centerlines are
-        read-only views of one float32 copy of ``points``."""
+        read-only views of one float32 copy of ``points``. ``typed``: the values already
+        have the fields' types (str ids, bool flags, lists of str), as a typed Arrow column
+        gives them, so the per-value conversions are skipped."""
         offsets = np.asarray(offsets, np.int64)
         n = len(offsets) - 1
         counts = np.diff(offsets)
@@ -123,6 +126,21 @@ class Lane:
         points2 = [flat2[b[k]:b[k + 1]] for k in range(n)]
         new = object.__new__
         out = []
+        if typed and (None in ids or None in is_intersection or None in itertools.chain(
+                itertools.chain.from_iterable(filter(None, predecessors)),
+                itertools.chain.from_iterable(filter(None, successors)))):
+            typed = False  # nulls (a damaged file): convert them as the constructor does
+        if typed:  # the same fields without the per-value conversions
+            for k in range(n):
+                ln = new(cls)
+                pr, su = predecessors[k], successors[k]
+                ln.__dict__.update({
+                    "id": ids[k], "centerline": points2[k],
+                    "is_intersection": is_intersection[k], "turn_direction": turn_direction[k],
+                    "predecessors": tuple(pr) if pr else (), "successors": tuple(su) if su else (),
+                    "left_neighbor": left_neighbor[k], "right_neighbor": right_neighbor[k]})
+                out.append(ln)
+            return out
         for k in range(n):
             ln = new(cls)
             left, right = left_neighbor[k], right_neighbor[k]

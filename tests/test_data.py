@@ -42,6 +42,9 @@ def test_columnwise_decoder_gives_the_rowwise_scenes(sim_dataset, tmp_path):
         rows = [ds[i] for i in range(n)]
         assert_same_scenes(ds.scenes(range(n)), rows)
         assert_same_scenes(list(ds), rows)
+        # a run of rows is read as a slice of the table, anything else by a gather
+        assert_same_scenes(ds.scenes(range(2, n - 1)), rows[2: n - 1])
+        assert_same_scenes(ds.scenes([3]), rows[3:4])
         order = [n - 1, 0, -1, 2, 2]
         assert_same_scenes(ds.scenes(order), [rows[i] for i in order])
         assert ds.scenes([]) == []
@@ -129,6 +132,15 @@ def test_lanes_from_columns_are_checked_like_the_constructor():
              "lane 'b': turn_direction 'sideways'")):
         with pytest.raises(SceneError, match=match):
             Lane.many(points=p, offsets=offsets, **{**cols, **kw})
+    # values of the fields' types (as Arrow gives them): the same lanes without conversions;
+    # nulls (a damaged file) are converted as the constructor converts them
+    assert Lane.many(points=pts, offsets=[0, 4, 10], typed=True, **cols) == [a, b]
+    nulls = {**cols, "ids": [None, "b"], "successors": [[None], None]}
+    for typed in (False, True):
+        got = Lane.many(points=pts, offsets=[0, 4, 10], typed=typed, **nulls)
+        assert got[0] == Lane(None, [[0, 0], [1, 0]], successors=(None,), right_neighbor="b",
+                              turn_direction="none")
+        assert got[0].id == "None" and got[0].successors == ("None",)
     with pytest.raises(SceneError, match="centerline must be"):
         Lane("a", [[0, 0]])
     assert Lane.many([], pts, [0], [], [], [], [], [], []) == []

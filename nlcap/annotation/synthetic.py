@@ -84,7 +84,9 @@ ALL scene agents (scene order, ``scene.track_ids``) of a list of content-token s
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
+import gc
 import hashlib
 import itertools
 import math
@@ -399,11 +401,31 @@ def annotate(scenes: Sequence[Scene] | Iterable[Scene], config: SyntheticConfig 
 _DS_STATE: tuple | None = None  # what forked dataset workers read (set only around a pool)
 
 
+def _label_rows(ds, rows: tuple[int, int], cfg: SyntheticConfig, seed: int):
+    ann = annotate(ds.scenes(range(*rows)), cfg, seed)
+    return ann.descriptions, ann.reasons, ann.has_map
+
+
 def _dataset_job(rows: tuple[int, int]):
     """Read rows ``[a, b)`` of the dataset and label them, in a forked worker."""
     ds, cfg, seed = _DS_STATE  # type: ignore[misc]
-    ann = annotate(ds.scenes(range(*rows)), cfg, seed)
-    return ann.descriptions, ann.reasons, ann.has_map
+    with _gc_paused():
+        return _label_rows(ds, rows, cfg, seed)
+
+
+@contextlib.contextmanager
+def _gc_paused():
+    """The cyclic garbage collector paused (restored after). Reading and labelling build
+    millions of small objects (lanes, token lists) that hold no reference cycles; with the
+    collector on, each of its full passes re-traverses everything kept so far (the growing
+    descriptions of the dataset): on 26,000 scenes that took 13.6 s against 9.8 s."""
+    was = gc.isenabled()
+    gc.disable()
+    try:
+        yield
+    finally:
+        if was:
+            gc.enable()
 
 
 def annotate_dataset(ds, config: SyntheticConfig | None = None, seed: int = 0,
@@ -441,18 +463,18 @@ def annotate_dataset(ds, config: SyntheticConfig | None = None, seed: int = 0,
         if progress is not None:
             progress(len(out.descriptions))
 
-    if w <= 1:
-        for rows in ranges:
-            ann = annotate(ds.scenes(range(*rows)), cfg, seed)
-            add((ann.descriptions, ann.reasons, ann.has_map))
-        return out
-    _DS_STATE = (ds, cfg, seed)
-    try:
-        with mp.get_context("fork").Pool(w) as pool:
-            for part in pool.imap(_dataset_job, ranges, chunksize=1):  # in order
-                add(part)
-    finally:
-        _DS_STATE = None
+    with _gc_paused():
+        if w <= 1:
+            for rows in ranges:
+                add(_label_rows(ds, rows, cfg, seed))
+            return out
+        _DS_STATE = (ds, cfg, seed)
+        try:
+            with mp.get_context("fork").Pool(w) as pool:
+                for part in pool.imap(_dataset_job, ranges, chunksize=1):  # in order
+                    add(part)
+        finally:
+            _DS_STATE = None
     return out
 
 
