@@ -20,6 +20,7 @@ Later stages add columns (e.g. ``descriptions`` from the annotators) with
 
 from __future__ import annotations
 
+import contextlib
 import gc
 import hashlib
 import json
@@ -40,6 +41,23 @@ SUMMARY_FILE = "nlcap.json"
 
 class DatasetError(RuntimeError):
     """A dataset directory that cannot be read or written; the message names the path."""
+
+
+@contextlib.contextmanager
+def gc_paused():
+    """The cyclic garbage collector paused, and restored after (nested uses are fine).
+
+    For code that builds many objects holding no reference cycles (scenes and their lanes,
+    token lists): with the collector on, each of its full passes re-traverses everything
+    the process holds so far, so the cost grows with what has been built (annotating
+    26,000 scenes: 13.6 s with it, 9.8 s without)."""
+    was = gc.isenabled()
+    gc.disable()
+    try:
+        yield
+    finally:
+        if was:
+            gc.enable()
 
 
 def _features():
@@ -348,21 +366,14 @@ class SceneDataset(Sequence[Scene]):
                 raise IndexError(f"scene index {i} outside 0..{len(self) - 1} in {self.path}")
         if not idx:
             return []
-        # the decoder makes tens of objects per lane and none of them forms a cycle: the
-        # cyclic collector, which would otherwise run again and again over everything the
-        # caller holds (a big column of descriptions, say), is paused while it runs
-        paused = gc.isenabled()
-        gc.disable()
-        try:
+        # the decoder makes tens of objects per lane and none of them forms a cycle
+        with gc_paused():
             tb = self.hf.with_format("arrow")
             # a run of consecutive rows is a slice of the table (its few chunks, no gather)
             run = idx[-1] - idx[0] == len(idx) - 1 and all(
                 b == a + 1 for a, b in zip(idx, idx[1:]))
             return _table_to_scenes(tb[idx[0]: idx[-1] + 1] if run else tb[idx], str(self.path),
                                     idx)
-        finally:
-            if paused:
-                gc.enable()
 
     def agent_slots(self, max_agents: int = 4) -> list[tuple[str, tuple[str, ...], list[int]]]:
         """For every scene, ``(scenario_id, track_ids, select_agents(scene, max_agents))``,

@@ -29,7 +29,7 @@ from typing import Any, Sequence
 import numpy as np
 import torch
 
-from .data import Batch, BatchConfig, SceneDataset, collate, load_scenes
+from .data import Batch, BatchConfig, SceneDataset, collate, gc_paused, load_scenes
 
 SPLITS = ("train", "val", "test")
 
@@ -164,14 +164,18 @@ class TokenSource:
         self.words: list[list[list[str]] | None] = []  # per scene, per slot: words
         self.all_refs: list[list[list[list[str]]]] = []  # per scene, per slot: references
         meta_rows = None
-        if captions:
-            by_key = _load_captions(captions, vocab)
-        else:
-            by_key = None
-            if "descriptions" not in ds.columns:
-                raise ValueError(f"{ds.path}: no descriptions; run `nlcap annotate {ds.path}` first "
-                                 "(or pass captions for the natural vocabulary)")
-            meta_rows = ds.column("descriptions")
+        if not captions and "descriptions" not in ds.columns:
+            raise ValueError(f"{ds.path}: no descriptions; run `nlcap annotate {ds.path}` first "
+                             "(or pass captions for the natural vocabulary)")
+        with gc_paused():  # hundreds of thousands of word lists, no cycles
+            if captions:
+                by_key = _load_captions(captions, vocab)
+            else:
+                by_key = None
+                meta_rows = ds.column("descriptions")
+            self._fill(ds, meta_rows, by_key, max_agents)
+
+    def _fill(self, ds: SceneDataset, meta_rows, by_key, max_agents: int) -> None:
         for i, (sid, tracks, sel) in enumerate(ds.agent_slots(max_agents)):
             if by_key is None:
                 per_agent = meta_rows[i] or []
@@ -233,12 +237,13 @@ class ArrayCache:
                  tokens: TokenSource | None):
         parts = []
         idx = list(indices)
-        for k in range(0, len(idx), 256):
-            chunk = idx[k: k + 256]
-            toks = None if tokens is None else [tokens.ids(i) for i in chunk]
-            if toks is not None and all(t is None for t in toks):
-                toks = [np.zeros((1, tokens.m), np.int64)] + toks[1:]  # keep the columns
-            parts.append(collate(ds.scenes(chunk), bcfg, toks))
+        with gc_paused():  # scenes, lanes and arrays: no cycles
+            for k in range(0, len(idx), 256):
+                chunk = idx[k: k + 256]
+                toks = None if tokens is None else [tokens.ids(i) for i in chunk]
+                if toks is not None and all(t is None for t in toks):
+                    toks = [np.zeros((1, tokens.m), np.int64)] + toks[1:]  # keep the columns
+                parts.append(collate(ds.scenes(chunk), bcfg, toks))
         self.indices = idx
         self.fields: dict[str, torch.Tensor | None] = {}
         for f in dataclasses.fields(Batch):

@@ -218,3 +218,28 @@ def test_collate_tokens():
 def test_resample_polyline():
     r = resample_polyline(np.array([[0.0, 0.0], [10.0, 0.0], [10.0, 10.0]]), 5)
     assert np.allclose(r, [[0, 0], [5, 0], [10, 0], [10, 5], [10, 10]])
+
+
+def test_gc_paused_restores_the_collector():
+    import gc
+
+    from nlcap.data import gc_paused
+
+    assert gc.isenabled()
+    with gc_paused():
+        assert not gc.isenabled()
+        with gc_paused():  # nested: the outer pause holds
+            assert not gc.isenabled()
+        assert not gc.isenabled()
+    assert gc.isenabled()
+    with pytest.raises(KeyError):
+        with gc_paused():
+            raise KeyError("x")
+    assert gc.isenabled()
+    gc.disable()
+    try:
+        with gc_paused():
+            pass
+        assert not gc.isenabled()  # it was off before: it stays off
+    finally:
+        gc.enable()

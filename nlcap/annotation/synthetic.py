@@ -84,9 +84,7 @@ ALL scene agents (scene order, ``scene.track_ids``) of a list of content-token s
 
 from __future__ import annotations
 
-import contextlib
 import dataclasses
-import gc
 import hashlib
 import itertools
 import math
@@ -96,6 +94,7 @@ from typing import Any, Iterable, Sequence
 
 import numpy as np
 
+from ..data import gc_paused
 from ..scene import Scene
 from ..vocab.base import AGENT_TOKENS, SYNTHETIC_WORDS
 
@@ -409,23 +408,8 @@ def _label_rows(ds, rows: tuple[int, int], cfg: SyntheticConfig, seed: int):
 def _dataset_job(rows: tuple[int, int]):
     """Read rows ``[a, b)`` of the dataset and label them, in a forked worker."""
     ds, cfg, seed = _DS_STATE  # type: ignore[misc]
-    with _gc_paused():
+    with gc_paused():
         return _label_rows(ds, rows, cfg, seed)
-
-
-@contextlib.contextmanager
-def _gc_paused():
-    """The cyclic garbage collector paused (restored after). Reading and labelling build
-    millions of small objects (lanes, token lists) that hold no reference cycles; with the
-    collector on, each of its full passes re-traverses everything kept so far (the growing
-    descriptions of the dataset): on 26,000 scenes that took 13.6 s against 9.8 s."""
-    was = gc.isenabled()
-    gc.disable()
-    try:
-        yield
-    finally:
-        if was:
-            gc.enable()
 
 
 def annotate_dataset(ds, config: SyntheticConfig | None = None, seed: int = 0,
@@ -463,7 +447,7 @@ def annotate_dataset(ds, config: SyntheticConfig | None = None, seed: int = 0,
         if progress is not None:
             progress(len(out.descriptions))
 
-    with _gc_paused():
+    with gc_paused():
         if w <= 1:
             for rows in ranges:
                 add(_label_rows(ds, rows, cfg, seed))
