@@ -70,6 +70,8 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Iterable, Iterator, Sequence
 
+from ..data import gc_paused
+
 REQUIRED_COLUMNS = ("scenario_id", "track_id", "caption")
 OPTIONAL_COLUMNS = ("annotator", "start_time", "end_time", "split")
 SPLITS = ("train", "val", "test")
@@ -239,6 +241,7 @@ class _SceneIndex:
         return self._slots[sid]
 
 
+@gc_paused()  # the rows, tokens and rejections it builds hold no cycles
 def import_captions(csv_path: str | os.PathLike, scenes=None, *, max_chars: int = MAX_CHARS,
                     max_agents: int = 4) -> ImportResult:
     """Read a caption CSV (schema in annotation/README.md) and join it to ``scenes``.
