@@ -693,6 +693,15 @@ def test_real_samples(name, sub, capsys):
     assert st["with_description"] > 0
     assert all(m for m in ann.has_map)  # these samples carry lanes
     assert st["token_counts"]["LaneKeep"] > 0
+    # stored and read back, then read and labelled by two forked workers: the same labels
+    import tempfile
+
+    from nlcap.data import load_scenes, write_scenes
+
+    with tempfile.TemporaryDirectory() as d:
+        write_scenes(scenes, Path(d) / "ds")
+        got = syn.annotate_dataset(load_scenes(Path(d) / "ds"), workers=2, batch=2)
+    assert got.descriptions == ann.descriptions and got.reasons == ann.reasons
 
 
 def test_families_chain_keeps_concurrent_words_and_caps():
