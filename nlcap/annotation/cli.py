@@ -1,7 +1,8 @@
 """``nlcap annotate`` and ``nlcap stats``: the synthetic language on a dataset.
 
-``nlcap annotate DIR [--seed S] [--config FILE.json|.yaml] [--workers K] [--json]`` labels every agent of
-every scene with :mod:`nlcap.annotation.synthetic` and stores the result with the dataset
+``nlcap annotate DIR [--seed S] [--config FILE.json|.yaml] [--workers K] [--json]`` labels
+every agent of every scene with :mod:`nlcap.annotation.synthetic` (``--workers`` forked
+processes read and label batches of rows) and stores the result with the dataset
 (atomically) as the column ``descriptions``: per scene, a list over ALL scene agents (in
 ``scene.track_ids`` order) of a list of content-token strings (no ``<bos>``/``<eos>``; an
 empty list means the agent has no description). The settings, seed and the table below are
