@@ -17,7 +17,7 @@ run long enough). Figures, in trajectories (agents) per second:
 ``annotate_nomap_trajectories_per_s``   the same scenes without lanes (no lane tokens), 1 core
 ``annotate_nomap_trajectories_per_cpu_s``  the same per CPU second
 ``annotate_load_scenes_per_s``          reading scenes back from the Arrow dataset (for
-                                        scale: ``nlcap annotate`` is bounded by this)
+                                        scale: most of ``nlcap annotate``'s time)
 ``annotate_dataset_trajectories_per_s``  what ``nlcap annotate`` does: read the scenes from
                                         the Arrow dataset and label them, one process
 ``annotate_dataset_trajectories_per_s_workers``  the same with ``workers`` forked processes

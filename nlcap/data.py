@@ -456,8 +456,8 @@ def add_columns(path: str | os.PathLike, columns: dict[str, list[Any]],
         feat = None if features is None else features.get(name)
         # the new fingerprint from the values' JSON (datasets would otherwise hash the column
         # by pickling it with dill: 0.57 s for the 26,000-scene descriptions, against 0.03)
-        fp = hashlib.sha256(json.dumps([hf._fingerprint, name, values], default=_json_default)
-                            .encode()).hexdigest()[:32]
+        fp = hashlib.sha256(json.dumps([getattr(hf, "_fingerprint", ""), name, values],
+                                       default=_json_default).encode()).hexdigest()[:32]
         hf = hf.add_column(name, values, feature=feat, new_fingerprint=fp)
     tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.tmp-", dir=path.parent))
     try:

@@ -673,7 +673,7 @@ REAL_SOURCES = [("argoverse2", "argoverse2"), ("womd", "womd"), ("scenarionet", 
 
 
 @pytest.mark.parametrize("name,sub", REAL_SOURCES)
-def test_real_samples(name, sub, capsys):
+def test_real_samples(name, sub, capsys, tmp_path):
     if not (REAL / sub).is_dir():
         pytest.skip(f"real data sample missing: {REAL / sub}")
     try:
@@ -694,13 +694,10 @@ def test_real_samples(name, sub, capsys):
     assert all(m for m in ann.has_map)  # these samples carry lanes
     assert st["token_counts"]["LaneKeep"] > 0
     # stored and read back, then read and labelled by two forked workers: the same labels
-    import tempfile
-
     from nlcap.data import load_scenes, write_scenes
 
-    with tempfile.TemporaryDirectory() as d:
-        write_scenes(scenes, Path(d) / "ds")
-        got = syn.annotate_dataset(load_scenes(Path(d) / "ds"), workers=2, batch=2)
+    write_scenes(scenes, tmp_path / "ds")
+    got = syn.annotate_dataset(load_scenes(tmp_path / "ds"), workers=2, batch=2)
     assert got.descriptions == ann.descriptions and got.reasons == ann.reasons
 
 
