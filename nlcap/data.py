@@ -600,6 +600,28 @@ class Batch:
 
 def scene_arrays(scene: Scene, cfg: BatchConfig) -> dict[str, np.ndarray]:
     """The per-scene numpy arrays that :func:`collate` stacks."""
+    out, polys = _scene_arrays(scene, cfg)
+    if polys:
+        out["lanes"][: len(polys)] = resample_polylines(polys, cfg.lane_points)
+    return out
+
+
+def _resample_many(polys: list[np.ndarray], n: int) -> np.ndarray:
+    """:func:`resample_polylines` of many polylines (several scenes' lanes), the same rows:
+    polylines of similar point counts go together (each group is padded to its longest,
+    so one long lane does not widen them all)."""
+    counts = np.fromiter(map(len, polys), np.int64, len(polys))
+    out = np.empty((len(polys), n, 2), np.float64)
+    group = np.ceil(np.log2(counts)).astype(np.int64)
+    for g in np.unique(group):
+        rows = np.nonzero(group == g)[0]
+        out[rows] = resample_polylines([polys[r] for r in rows], n)
+    return out
+
+
+def _scene_arrays(scene: Scene, cfg: BatchConfig) -> tuple[dict[str, np.ndarray], list]:
+    """:func:`scene_arrays` before the lanes are resampled: the arrays (``lanes`` still
+    zero) and the kept centerlines in the focal frame, in slot order."""
     sel = select_agents(scene, cfg.max_agents)
     origin, yaw = scene.frame()
     a, tp = cfg.max_agents, scene.n_past
@@ -618,6 +640,7 @@ def scene_arrays(scene: Scene, cfg: BatchConfig) -> dict[str, np.ndarray]:
     lanes = np.zeros((cfg.max_lanes, cfg.lane_points, 2), np.float32)
     lmask = np.zeros(cfg.max_lanes, bool)
     lattr = np.zeros((cfg.max_lanes, 4), np.float32)
+    polys: list[np.ndarray] = []
     if scene.lanes:
         # every centerline in the focal frame at once; a lane's distance is its nearest point
         counts = np.array([len(ln.centerline) for ln in scene.lanes])
@@ -626,9 +649,7 @@ def scene_arrays(scene: Scene, cfg: BatchConfig) -> dict[str, np.ndarray]:
         dist = np.minimum.reduceat(np.linalg.norm(local, axis=-1), starts)
         order = [k for k in np.argsort(dist, kind="stable") if dist[k] <= cfg.lane_radius]
         order = order[: cfg.max_lanes]
-        if order:
-            lanes[: len(order)] = resample_polylines(
-                [local[starts[k]: starts[k] + counts[k]] for k in order], cfg.lane_points)
+        polys = [local[starts[k]: starts[k] + counts[k]] for k in order]
         for j, k in enumerate(order):
             ln = scene.lanes[k]
             lmask[j] = True
@@ -640,7 +661,7 @@ def scene_arrays(scene: Scene, cfg: BatchConfig) -> dict[str, np.ndarray]:
         "agent_mask": mask, "agent_type": types, "lanes": lanes, "lane_mask": lmask,
         "lane_attr": lattr, "origin": np.asarray(origin, np.float64),
         "yaw": np.float64(yaw), "agent_index": idx,
-    }
+    }, polys
 
 
 def collate(scenes: Sequence[Scene], cfg: BatchConfig | None = None,
@@ -658,7 +679,16 @@ def collate(scenes: Sequence[Scene], cfg: BatchConfig | None = None,
     shapes = {(s.n_past, s.n_future) for s in scenes}
     if len(shapes) != 1:
         raise ValueError(f"collate: scenes have different (n_past, n_future): {sorted(shapes)}")
-    parts = [scene_arrays(s, cfg) for s in scenes]
+    pairs = [_scene_arrays(s, cfg) for s in scenes]
+    # every scene's kept lanes resampled together (the same rows: resampling is per row)
+    polys = [p for _, ps in pairs for p in ps]
+    if polys:
+        res = _resample_many(polys, cfg.lane_points)
+        k = 0
+        for arrays, ps in pairs:
+            arrays["lanes"][: len(ps)] = res[k: k + len(ps)]
+            k += len(ps)
+    parts = [arrays for arrays, _ in pairs]
     out = {k: torch.from_numpy(np.stack([p[k] for p in parts])) for k in parts[0]}
     if tokens is not None:
         m = max((t.shape[1] for t in tokens if t is not None), default=1)

@@ -102,6 +102,16 @@ def assert_same_scenes(got, want) -> None:
                 assert type(x) is type(y) and x == y, (a.scenario_id, f.name, x, y)
 
 
+def assert_collated_lanes_as_per_scene(scenes, cfg) -> None:
+    """:func:`nlcap.data.collate` (every scene's lanes resampled together, grouped by point
+    count) gives, bit for bit, the lanes of :func:`nlcap.data.scene_arrays` of each scene."""
+    from nlcap.data import collate, scene_arrays
+
+    got = collate(scenes, cfg).lanes.numpy()
+    want = np.stack([scene_arrays(s, cfg)["lanes"] for s in scenes])
+    assert got.dtype == want.dtype and np.array_equal(got, want)
+
+
 def assert_lane_arrays_as_plain(scene, cfg) -> None:
     """:func:`nlcap.data.scene_arrays`' lane arrays equal, bit for bit, those of the plain
     per-lane loop it replaced (each lane into the frame, its nearest point, one

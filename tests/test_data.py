@@ -6,7 +6,8 @@ import pytest
 from nlcap.data import (BatchConfig, DatasetError, add_columns, collate, load_scenes,
                         resample_polyline, resample_polylines, select_agents, write_scenes)
 from nlcap.scene import from_frame
-from conftest import assert_lane_arrays_as_plain, assert_same_scenes, make_scene
+from conftest import (assert_collated_lanes_as_per_scene, assert_lane_arrays_as_plain,
+                      assert_same_scenes, make_scene)
 
 
 def _same(a, b):
@@ -83,9 +84,12 @@ def test_lane_arrays_are_the_plain_loops(sim_dataset):
     cfgs = (BatchConfig(), BatchConfig(max_lanes=3, lane_points=2),
             BatchConfig(max_lanes=64, lane_points=7, lane_radius=15.0),
             BatchConfig(lane_radius=0.0))
+    scenes = ds.scenes(range(len(ds)))
     for cfg in cfgs:
-        for s in ds.scenes(range(len(ds))):
+        for s in scenes:
             assert_lane_arrays_as_plain(s, cfg)
+        # collate resamples every scene's lanes together: the rows of one scene at a time
+        assert_collated_lanes_as_per_scene(scenes, cfg)
     assert_lane_arrays_as_plain(make_scene(0, lanes=False), BatchConfig())
 
 

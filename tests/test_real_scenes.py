@@ -55,6 +55,9 @@ def test_sample_on_real_scenes(source, sumo_run, tmp_path, capsys):
 
     for s in ds:  # and collate's lanes are those of the plain per-lane loop
         assert_lane_arrays_as_plain(s, BatchConfig())
+    from conftest import assert_collated_lanes_as_per_scene
+
+    assert_collated_lanes_as_per_scene(list(ds), BatchConfig())
     scene = ds[0]
     assert scene.lanes, f"{source}: the converted scene has no lanes"
     png = tmp_path / "sample.png"
