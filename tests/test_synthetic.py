@@ -356,6 +356,62 @@ def test_yield_extension_from_a_lane_leading_into_a_junction():
     assert "Yield" not in seg_tokens(ann)
 
 
+def _fork_scene(ways="SL"):
+    """A target waiting at x = -4.5 on lane A, which forks into junction lanes ``ways``: S
+    (straight) and L (left) both cross the other's path (x = 2, passed at step 15); R (a
+    right turn) never comes near it."""
+    lanes = {"S": Lane("S", np.array([[-1.0, 0.0], [3.0, 0.0], [8.0, 0.0]]),
+                       is_intersection=True, predecessors=("A",)),
+             "L": Lane("L", np.array([[-1.0, 0.0], [1.5, 0.5], [2.5, 3.0], [3.0, 10.0]]),
+                       is_intersection=True, predecessors=("A",)),
+             "R": Lane("R", np.array([[-1.0, 0.0], [-0.5, -3.0], [-0.5, -10.0]]),
+                       is_intersection=True, predecessors=("A",))}
+    a = Lane("A", np.array([[-100.0, 0.0], [-1.0, 0.0]]), successors=tuple(ways))
+    target, other = _junction_target()
+    target = target - np.array([1.5, 0.0])
+    return make_scene([target, other], [a] + [lanes[w] for w in ways])
+
+
+def test_yield_at_a_fork_ahead_of_the_stop_line():
+    """A target waiting on a lane that forks into junction lanes: its way on is unknown.
+    ``yield_fork="every"`` (the default) extends its path along each way and says Yield
+    only if every way meets the other's path after the other; ``"any"`` if one does;
+    ``"stop"`` (the labeller before) ends the path at the fork: no Yield."""
+    def yields(ways, fork):
+        ann = annotate([_fork_scene(ways)], SyntheticConfig(yield_fork=fork),
+                       return_segments=True)
+        return [(tk, r) for tk, s, e, r in ann.segments[0][0] if tk == "Yield"]
+
+    assert SyntheticConfig().yield_fork == "every"
+    # both ways on cross the other's path
+    assert yields("SL", "every") == yields("SL", "any") == [("Yield", 1)]
+    assert yields("SL", "stop") == []
+    # the right turn never comes near it
+    assert yields("SLR", "every") == yields("RSL", "every") == []
+    assert yields("SLR", "any") == yields("RSL", "any") == [("Yield", 1)]
+    for fork in syn.YIELD_FORKS:  # one way on (no fork): the settings agree
+        assert yields("S", fork) == [("Yield", 1)]
+    with pytest.raises(ValueError, match="yield_fork"):
+        SyntheticConfig(yield_fork="all")
+
+
+def test_yield_fork_every_in_two_passes_is_one_pass(sim_dataset, monkeypatch):
+    """``every`` tests the first path of each pair, then the other paths only of the pairs
+    that yield on it: the same segments as testing every path, on SUMO scenes and on forks
+    where the first path yields and a later one does not (or does)."""
+    from nlcap.data import load_scenes
+
+    scenes = list(load_scenes(sim_dataset)) + [_fork_scene(w) for w in
+                                               ("SL", "LS", "SLR", "RSL", "LRS", "S", "R")]
+    cfg = SyntheticConfig(yield_fork="every")
+    got = annotate(scenes, cfg, seed=2, return_segments=True)
+    monkeypatch.setattr(syn, "_YIELD_TWO_PASS", False)
+    want = annotate(scenes, cfg, seed=2, return_segments=True)
+    assert got.segments == want.segments and got.descriptions == want.descriptions
+    n = sum(tk == "Yield" for s in got.segments for a in s for tk, *_ in a)
+    assert n >= 4  # the fork scenes' and SUMO's: the comparison is not vacuous
+
+
 def _filters_bench():
     import importlib.util
     import sys

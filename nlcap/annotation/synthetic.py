@@ -61,8 +61,11 @@ Yield Agent#k       paths meet (within ``yield_buffer``, or cross), the other ag
                     runs within ``yield_lane_heading`` of its heading (in a junction the
                     nearest lane is often another connection's) through unique successors
                     (predecessors), where that chain holds a junction lane, so also from a
-                    lane leading into one. The segment runs from the other agent's arrival
-                    to the target's.
+                    lane leading into one. Where the target's lane forks ahead (a vehicle
+                    at the stop line: its way on is not known yet), ``yield_fork="every"``
+                    extends its path along each way on and needs every one to meet the
+                    other's as above ("any": one; "stop": the path ends at the fork). The
+                    segment runs from the other agent's arrival to the target's.
 ==================  ==========================================================================
 
 Trajectories with fewer than ``min_valid_fraction`` valid steps, not observed at t = 0,
@@ -115,6 +118,7 @@ LANE_TOKENS = ("LaneKeep", "LaneChangeLeft", "LaneChangeRight")
 FAMILIES = (("MoveFast", "MoveSlow", "Stop"), ("SpeedUp", "SlowDown"), ("TurnLeft", "TurnRight"),
             LANE_TOKENS, ("Follow", "Yield"))
 CHAINS = ("paper", "families")
+YIELD_FORKS = ("stop", "every", "any")  # SyntheticConfig.yield_fork
 #: family index of each segment token code (code 0, no token, never reaches the chain)
 _FAMILY_OF = np.array([next((f for f, toks in enumerate(FAMILIES) if t in toks), 0)
                        for t in SEGMENT_TOKENS], np.int64)
@@ -180,6 +184,8 @@ class SyntheticConfig:
     yield_extend: float = 20.0  # m; paths extended along junction lanes beyond the window
     yield_extend_speed: float = 2.0  # m/s; least speed assumed on those extensions
     yield_extend_spacing: float = 3.0  # m between points of an extension
+    yield_fork: str = "every"  # at a fork ahead: "stop" the path there, or extend it along
+    #   every way on and say Yield if the target yields on "every" one (or on "any" one)
     yield_lane_heading: float = 45.0  # deg; an extension starts on a lane running within
     #   this of the agent's heading (inside junctions the nearest lane often does not)
     # -- the description
@@ -208,6 +214,9 @@ class SyntheticConfig:
             raise ValueError("SyntheticConfig.min_valid_fraction must be in [0, 1]")
         if self.chain not in CHAINS:
             raise ValueError(f"SyntheticConfig.chain must be one of {CHAINS}, got {self.chain!r}")
+        if self.yield_fork not in YIELD_FORKS:
+            raise ValueError(f"SyntheticConfig.yield_fork must be one of {YIELD_FORKS}, "
+                             f"got {self.yield_fork!r}")
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
@@ -1607,12 +1616,14 @@ def _start_lanes(ch: _Chunk, cfg: SyntheticConfig, lane, agents: np.ndarray,
     return out
 
 
-def _chain_polys(lane, starts: np.ndarray, forward: bool) -> tuple[np.ndarray, np.ndarray]:
+def _chain_polys(lane, starts: np.ndarray, forward: bool, fan: bool = False
+                 ) -> tuple[np.ndarray, np.ndarray]:
     """Per start lane: the polyline of the lane and the lanes that continue it (forward:
-    successors, else predecessors; depth 2, only a unique touching one), walked from the
-    start lane's side (backward: reversed), padded to one length by repeating its last point.
-    Only chains that hold a junction lane count. Returns (the rows of ``starts`` that have
-    such a chain, their polylines [m, L, 2] float64)."""
+    successors, else predecessors; depth 2, only a unique touching one; with ``fan``, every
+    touching one, a chain per way), walked from the start lane's side (backward: reversed),
+    padded to one length by repeating its last point. Only chains that hold a junction lane
+    count. Returns (the rows of ``starts`` that have such a chain, once per chain and in
+    order, their polylines [m, L, 2] float64)."""
     pts, off, is_int, graph = lane["pts"], lane["pt_off"], lane["is_int"], lane["graph"]
     if "ends" not in lane:  # first and last point of every lane (both directions use them)
         lane["ends"] = (pts[off[:-1]], pts[off[1:] - 1])
@@ -1621,6 +1632,7 @@ def _chain_polys(lane, starts: np.ndarray, forward: bool) -> tuple[np.ndarray, n
     nu = len(uniq)
     chain = np.full((nu, 3), -1, np.int64)  # walk order from the start lane
     chain[:, 0] = uniq
+    cu = np.arange(nu)  # the unique start of each chain
     kind = "successors" if forward else "predecessors"
     active = np.arange(nu)
     for level in (1, 2):
@@ -1628,20 +1640,44 @@ def _chain_polys(lane, starts: np.ndarray, forward: bool) -> tuple[np.ndarray, n
             break
         cur = chain[active, level - 1]
         owner, h = _expand(graph, kind, np.arange(len(cur)), cur)
-        # the lane that continues this one (touching it); none or a fork: the chain stops
+        # the lanes that continue this one (touching it); none: the chain stops; a fork:
+        # the chain stops, or (fan) branches into one chain per way on
         if forward:
             touch = np.abs(first_pt[h] - last_pt[cur[owner]]).sum(-1) < 1.0
         else:
             touch = np.abs(last_pt[h] - first_pt[cur[owner]]).sum(-1) < 1.0
-        nt = np.bincount(owner[touch], minlength=len(cur))
+        o, hh = owner[touch], h[touch]
+        if fan and len(o):
+            # _expand lists each lane's links in order: the first of each owner extends the
+            # chain in place, every further one copies it into a new chain
+            first = np.concatenate([[True], o[1:] != o[:-1]])
+            chain[active[o[first]], level] = hh[first]
+            new = chain[active[o[~first]]]
+            new[:, level] = hh[~first]
+            base = len(chain)
+            chain = np.concatenate([chain, new])
+            cu = np.concatenate([cu, cu[active[o[~first]]]])
+            active = np.concatenate([active[o[first]], base + np.arange(len(new))])
+            continue
+        nt = np.bincount(o, minlength=len(cur))
         one = nt == 1
         nxt = np.full(len(cur), -1, np.int64)
-        nxt[owner[touch][one[owner[touch]]]] = h[touch][one[owner[touch]]]
+        nxt[o[one[o]]] = hh[one[o]]
         chain[active[one], level] = nxt[one]
         active = active[one]
     has_int = (np.where(chain >= 0, is_int[np.maximum(chain, 0)], False)).any(1)
-    rows = np.nonzero(has_int[inv])[0]
-    ch_r = chain[inv[rows]]  # [m, 3]
+    if len(chain) == nu:  # one chain per unique start
+        rows = np.nonzero(has_int[inv])[0]
+        ch_r = chain[inv[rows]]  # [m, 3]
+    else:  # the chains of each start row, in chain order
+        keep = np.nonzero(has_int)[0]
+        keep = keep[np.argsort(cu[keep], kind="stable")]
+        n_u = np.bincount(cu[keep], minlength=nu)
+        off_u = np.concatenate([[0], np.cumsum(n_u)])
+        c_s = n_u[inv]
+        rows = np.repeat(np.arange(len(starts)), c_s)
+        k_in = np.arange(int(c_s.sum())) - np.repeat(np.cumsum(c_s) - c_s, c_s)
+        ch_r = chain[keep[off_u[inv[rows]] + k_in]]
     m = len(rows)
     if m == 0:
         return rows, np.zeros((0, 1, 2))
@@ -1667,7 +1703,7 @@ def _chain_polys(lane, starts: np.ndarray, forward: bool) -> tuple[np.ndarray, n
 
 
 def _extensions(ch: _Chunk, cfg: SyntheticConfig, lane, agents: np.ndarray, forward: bool,
-                speed: np.ndarray, heading: np.ndarray):
+                speed: np.ndarray, heading: np.ndarray, fan: bool = False):
     """Paths beyond the window along the lane graph, for Yield.
 
     forward: from the agent's last valid point along its lane there (:func:`_start_lanes`:
@@ -1675,10 +1711,14 @@ def _extensions(ch: _Chunk, cfg: SyntheticConfig, lane, agents: np.ndarray, forw
     from its first valid point back along its lane and unique predecessors. Only when an
     intersection lane is involved (a junction, including one the agent is about to enter),
     at most ``yield_extend`` metres. Returns (points [n, E, 2], times [n, E] in window steps,
-    ok [n, E]); E = 0 without a map.
+    ok [n, E]); E = 0 without a map. With ``fan`` (forward only) the chains branch at forks
+    (:func:`_chain_polys`): the rows are paths, at least one per agent (empty where it has
+    none), ordered by agent, and a fourth array gives each path's agent (row of ``agents``).
     """
     n = len(agents)
     empty = (np.zeros((n, 0, 2), np.float32), np.zeros((n, 0)), np.zeros((n, 0), bool))
+    if fan:
+        empty = empty + (np.arange(n),)
     if lane is None or lane.get("row") is None or n == 0:
         return empty
     T, dt = ch.T, ch.dt
@@ -1688,10 +1728,18 @@ def _extensions(ch: _Chunk, cfg: SyntheticConfig, lane, agents: np.ndarray, forw
     g = _start_lanes(ch, cfg, lane, agents, step, heading)
     g[~anyv] = -1
     cand = np.nonzero(g >= 0)[0]
-    sub, poly = _chain_polys(lane, g[cand], forward)
+    sub, poly = _chain_polys(lane, g[cand], forward, fan)
     if not len(sub):
         return empty
     rows_a = cand[sub]
+    own = None
+    if fan:  # one row per chain, plus an empty one for each agent without a chain, by agent
+        bare = np.setdiff1d(np.arange(n), rows_a)
+        own_all = np.concatenate([rows_a, bare])
+        order = np.argsort(own_all, kind="stable")
+        own = own_all[order]
+        pos = np.empty(len(own_all), np.int64)
+        pos[order] = np.arange(len(own_all))
     L = poly.shape[1]
     a = agents[rows_a]
     st = step[rows_a]
@@ -1738,18 +1786,19 @@ def _extensions(ch: _Chunk, cfg: SyntheticConfig, lane, agents: np.ndarray, forw
     v = np.maximum(speed[a, st].astype(np.float64), cfg.yield_extend_speed)
     tt = st[:, None] + (qa_c / v[:, None] / dt if forward else -qa_c / v[:, None] / dt)
     E = int(okq.sum(1).max())
-    P = np.zeros((n, E, 2), np.float32)
-    Tt = np.zeros((n, E))
-    ok = np.zeros((n, E), bool)
+    nr = n if own is None else len(own)
+    P = np.zeros((nr, E, 2), np.float32)
+    Tt = np.zeros((nr, E))
+    ok = np.zeros((nr, E), bool)
     # okq is a prefix of each row: forward rows start at column 0; backward ones run far
     # to near, right-aligned (column E - 1 is the nearest point)
     rr, cc = np.nonzero(okq)
-    dest = rows_a[rr]
+    dest = rows_a[rr] if own is None else pos[rr]
     dc = cc if forward else E - 1 - cc
     P[dest, dc] = ext[rr, cc]
     Tt[dest, dc] = tt[rr, cc]
     ok[dest, dc] = True
-    return P, Tt, ok
+    return (P, Tt, ok) if own is None else (P, Tt, ok, own)
 
 
 _BLOCK = 8  # segments per block in the culled path tests
@@ -1865,6 +1914,12 @@ def _crossings(blocks_a, blocks_b, na: int, nb: int):
     return ca, cb
 
 
+#: False: ``yield_fork="every"`` tests every path of every pair in one pass (the plain
+#: computation, for tests); True: the first path of each pair, then the others of the pairs
+#: that yield on it (the same result)
+_YIELD_TWO_PASS = True
+
+
 def _yield(ch: _Chunk, cfg: SyntheticConfig, pairs, speed: np.ndarray, lane=None,
            debug: dict | None = None, heading: np.ndarray | None = None):
     """Yield segments: the target reaches the area where its path meets the other's more
@@ -1891,17 +1946,34 @@ def _yield(ch: _Chunk, cfg: SyntheticConfig, pairs, speed: np.ndarray, lane=None
     # per agent extensions (computed once per agent)
     ui = np.unique(i)
     uj = np.unique(j)
-    ua = np.union1d(ui, uj)
+    fan = cfg.yield_fork != "stop" and lane is not None
+    # forward extensions: the other's (to its fork), and the target's: the same, or with
+    # fan one path per way on, each pair repeated per path of its target (``pair``)
+    ua = uj if fan else np.union1d(ui, uj)
     fP, fT, fO = _extensions(ch, cfg, lane, ua, True, speed, heading)
     bP, bT, bO = _extensions(ch, cfg, lane, uj, False, speed, heading)
-    ri = np.searchsorted(ua, i)
     rja = np.searchsorted(ua, j)
     rj = np.searchsorted(uj, j)
+    pair = None
+    if fan:
+        gP, gT, gO, gown = _extensions(ch, cfg, lane, ui, True, speed, heading, fan=True)
+        cnt = np.bincount(gown, minlength=len(ui))  # paths per target (>= 1)
+        ru = np.searchsorted(ui, i)
+        c = cnt[ru]
+        n_pairs = len(i)
+        pair = np.repeat(np.arange(n_pairs), c)
+        path = np.repeat(np.cumsum(cnt)[ru] - c, c) + np.arange(int(c.sum())) \
+            - np.repeat(np.cumsum(c) - c, c)
+        i, j, rj, rja = i[pair], j[pair], rj[pair], rja[pair]
+        fPi, fTi, fOi = gP[path], gT[path], gO[path]
+    else:
+        ri = np.searchsorted(ua, i)
+        fPi, fTi, fOi = fP[ri], fT[ri], fO[ri]
     P = ch.pos
     n = len(idx)
-    pi = np.concatenate([P[i][:, idx], fP[ri]], 1)
-    vi = np.concatenate([ch.valid[i][:, idx], fO[ri]], 1)
-    ti = np.concatenate([np.broadcast_to(idx.astype(float), (len(i), n)), fT[ri]], 1)
+    pi = np.concatenate([P[i][:, idx], fPi], 1)
+    vi = np.concatenate([ch.valid[i][:, idx], fOi], 1)
+    ti = np.concatenate([np.broadcast_to(idx.astype(float), (len(i), n)), fTi], 1)
     pj = np.concatenate([bP[rj], P[j][:, idx], fP[rja]], 1)
     vj = np.concatenate([bO[rj], ch.valid[j][:, idx], fO[rja]], 1)
     tj = np.concatenate([bT[rj], np.broadcast_to(idx.astype(float), (len(j), n)), fT[rja]], 1)
@@ -1916,59 +1988,93 @@ def _yield(ch: _Chunk, cfg: SyntheticConfig, pairs, speed: np.ndarray, lane=None
     ix0, ix1, iy0, iy1 = bbox(pi, vi)
     jx0, jx1, jy0, jy1 = bbox(pj, vj)
     ok = (ix1 + b >= jx0) & (jx1 + b >= ix0) & (iy1 + b >= jy0) & (jy1 + b >= iy0)
+    if pair is not None:
+        n_paths = np.bincount(pair, minlength=n_pairs)  # per pair, before pruning
+        if cfg.yield_fork == "every":  # a pair with a path that never meets cannot yield
+            ok &= (np.bincount(pair[ok], minlength=n_pairs) == n_paths)[pair]
     if not ok.any():
         return empty
     i, j, pi, vi, ti, pj, vj, tj = (x[ok] for x in (i, j, pi, vi, ti, pj, vj, tj))
+    if pair is not None:
+        pair = pair[ok]
 
-    # which points lie in the shared area: within the buffer of the other's path, or where
-    # a segment crosses it (exact tests, only on blocks of segments whose boxes are near)
-    bi, bj = _seg_blocks(pi, vi), _seg_blocks(pj, vj)
-    ci, cj = _crossings(bi, bj, pi.shape[1], pj.shape[1])
-    in_i = _near_path(pi, vi, bj, b)
-    in_i[:, 1:] |= ci
-    in_j = _near_path(pj, vj, bi, b)
-    in_j[:, 1:] |= cj
-    has_i, has_j = in_i.any(1), in_j.any(1)
-    ei = np.argmax(in_i, 1)  # first point in the shared area
-    ej = np.argmax(in_j, 1)
-    Q = len(i)
-    ar = np.arange(Q)
-    ti_e, tj_e = ti[ar, ei], tj[ar, ej]  # window steps (extrapolated outside the window)
-    gap_ok = (ti_e - tj_e) * dt > cfg.yield_time_gap
-    future = ti_e > t0
+    def meets(sel):
+        """The tests below on rows ``sel`` (each row on its own): Yield per row, the
+        target's and the other's arrival steps, and the intermediate values."""
+        i, j, pi, vi, ti, pj, vj, tj = (x[sel] for x in (i_, j_, pi_, vi_, ti_, pj_, vj_, tj_))
+        # which points lie in the shared area: within the buffer of the other's path, or where
+        # a segment crosses it (exact tests, only on blocks of segments whose boxes are near)
+        bi, bj = _seg_blocks(pi, vi), _seg_blocks(pj, vj)
+        ci, cj = _crossings(bi, bj, pi.shape[1], pj.shape[1])
+        in_i = _near_path(pi, vi, bj, b)
+        in_i[:, 1:] |= ci
+        in_j = _near_path(pj, vj, bi, b)
+        in_j[:, 1:] |= cj
+        has_i, has_j = in_i.any(1), in_j.any(1)
+        ei = np.argmax(in_i, 1)  # first point in the shared area
+        ej = np.argmax(in_j, 1)
+        Q = len(i)
+        ar = np.arange(Q)
+        ti_e, tj_e = ti[ar, ei], tj[ar, ej]  # window steps (extrapolated outside the window)
+        gap_ok = (ti_e - tj_e) * dt > cfg.yield_time_gap
+        future = ti_e > t0
 
-    def arclen(p, v, e):
-        seg = np.sqrt(((p[:, 1:] - p[:, :-1]) ** 2).sum(-1))
-        seg = np.where(v[:, 1:] & v[:, :-1], seg, 0.0)
-        cum = np.concatenate([np.zeros((len(p), 1)), np.cumsum(seg, 1)], 1)
-        return cum[np.arange(len(p)), e]
+        def arclen(p, v, e):
+            seg = np.sqrt(((p[:, 1:] - p[:, :-1]) ** 2).sum(-1))
+            seg = np.where(v[:, 1:] & v[:, :-1], seg, 0.0)
+            cum = np.concatenate([np.zeros((len(p), 1)), np.cumsum(seg, 1)], 1)
+            return cum[np.arange(len(p)), e]
 
-    pre_ok = (arclen(pi, vi, ei) > cfg.yield_prefix) & (arclen(pj, vj, ej) > cfg.yield_prefix)
-    # the other's first point is far from the target's approach (segments before ei)
-    fj = np.argmax(vj, 1)
-    pf = pj[ar, fj]
-    dstart, _ = _point_seg(pf[:, None, 0], pf[:, None, 1], pi[:, :-1, 0], pi[:, :-1, 1],
-                           pi[:, 1:, 0], pi[:, 1:, 1], False)
-    dstart = np.where(vi[:, 1:] & vi[:, :-1] & vj[ar, fj][:, None], dstart, big)
-    before_e = np.arange(pi.shape[1] - 1)[None, :] < ei[:, None]
-    dstart = np.where(before_e, dstart, big).min(1)
-    init_ok = dstart > cfg.yield_initial_distance
-    # the target slows on its approach (window steps before it reaches the area)
-    W = window_steps(cfg.yield_slow_window, dt)
-    se = np.minimum(np.ceil(ti_e), T - 1).astype(np.int64)
-    tt = np.arange(T)[None, :]
-    win = (tt >= (se - W)[:, None]) & (tt <= se[:, None]) & ch.valid[i]
-    v = speed[i]
-    runmax = np.maximum.accumulate(np.where(win, v, -np.inf), axis=1)
-    drop = np.where(win, runmax - v, -np.inf).max(1)
-    vmin = np.where(win, v, np.inf).min(1)
-    slow_ok = (drop >= cfg.yield_min_slowdown) | (vmin < cfg.yield_stop_speed)
-    y = has_i & has_j & gap_ok & future & pre_ok & init_ok & slow_ok
-    if debug is not None:
-        debug.update(i=i, j=j, has_i=has_i, has_j=has_j, si=ti_e, sj=tj_e, gap_ok=gap_ok,
-                     future=future, pre_ok=pre_ok, init_ok=init_ok, slow_ok=slow_ok,
-                     drop=drop, vmin=vmin, dstart=dstart)
+        pre_ok = (arclen(pi, vi, ei) > cfg.yield_prefix) & (arclen(pj, vj, ej) > cfg.yield_prefix)
+        # the other's first point is far from the target's approach (segments before ei)
+        fj = np.argmax(vj, 1)
+        pf = pj[ar, fj]
+        dstart, _ = _point_seg(pf[:, None, 0], pf[:, None, 1], pi[:, :-1, 0], pi[:, :-1, 1],
+                               pi[:, 1:, 0], pi[:, 1:, 1], False)
+        dstart = np.where(vi[:, 1:] & vi[:, :-1] & vj[ar, fj][:, None], dstart, big)
+        before_e = np.arange(pi.shape[1] - 1)[None, :] < ei[:, None]
+        dstart = np.where(before_e, dstart, big).min(1)
+        init_ok = dstart > cfg.yield_initial_distance
+        # the target slows on its approach (window steps before it reaches the area)
+        W = window_steps(cfg.yield_slow_window, dt)
+        se = np.minimum(np.ceil(ti_e), T - 1).astype(np.int64)
+        tt = np.arange(T)[None, :]
+        win = (tt >= (se - W)[:, None]) & (tt <= se[:, None]) & ch.valid[i]
+        v = speed[i]
+        runmax = np.maximum.accumulate(np.where(win, v, -np.inf), axis=1)
+        drop = np.where(win, runmax - v, -np.inf).max(1)
+        vmin = np.where(win, v, np.inf).min(1)
+        slow_ok = (drop >= cfg.yield_min_slowdown) | (vmin < cfg.yield_stop_speed)
+        y = has_i & has_j & gap_ok & future & pre_ok & init_ok & slow_ok
+        return y, ti_e, tj_e, dict(i=i, j=j, has_i=has_i, has_j=has_j, si=ti_e, sj=tj_e,
+                                   gap_ok=gap_ok, future=future, pre_ok=pre_ok,
+                                   init_ok=init_ok, slow_ok=slow_ok, drop=drop, vmin=vmin,
+                                   dstart=dstart)
+
+    i_, j_, pi_, vi_, ti_, pj_, vj_, tj_ = i, j, pi, vi, ti, pj, vj, tj
+    if pair is None or debug is not None or cfg.yield_fork != "every" or not _YIELD_TWO_PASS:
+        y, ti_e, tj_e, dbg = meets(slice(None))
+        if debug is not None:
+            debug.update(dbg)
+    else:
+        # "every": the first path of each pair, then the other paths only of the pairs
+        # that yield on it (the rest cannot yield on every path)
+        head = np.concatenate([[True], pair[1:] != pair[:-1]])
+        y = np.zeros(len(i), bool)
+        ti_e, tj_e = np.zeros(len(i)), np.zeros(len(i))
+        h = np.nonzero(head)[0]
+        y[h], ti_e[h], tj_e[h], _ = meets(h)
+        rest = np.nonzero(~head & y[h][np.cumsum(head) - 1])[0]
+        if len(rest):
+            y[rest], ti_e[rest], tj_e[rest], _ = meets(rest)
     r = np.nonzero(y)[0]
+    if pair is not None and len(r):
+        # the pair's verdict over its ways on: "any" (one yields) or "every" (each yields;
+        # a path pruned above never meets the other's and so does not); the first
+        # yielding path gives the segment
+        if cfg.yield_fork == "every":
+            r = r[(np.bincount(pair[r], minlength=len(n_paths)) == n_paths)[pair[r]]]
+        r = r[np.concatenate([[True], pair[r][1:] != pair[r][:-1]])] if len(r) else r
     st = np.clip(np.floor(tj_e[r]), 0, T - 1).astype(np.int64)
     en = np.clip(np.ceil(ti_e[r]) - 1, 0, T - 1).astype(np.int64)
     return (i[r], st, np.maximum(en, st), np.full(len(r), TOK["Yield"], np.int16),
