@@ -1,0 +1,45 @@
+"""The training-step bench scripts run, report what they say they report, and refuse bad
+input (their timings are not checked: benchmarks, not tests)."""
+
+from __future__ import annotations
+
+import json
+import shutil
+
+import pytest
+
+from conftest import load_bench
+
+
+def test_lstm_calls_times_both_kernels(capsys):
+    mod = load_bench("lstm_calls")
+    assert mod.main(["--steps", "1", "3", "--rows", "5", "--reps", "1", "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert set(out) == {"fused_1x5", "cell_1x5", "fused_3x5", "cell_3x5"}
+    assert all(v > 0 for v in out.values())
+
+
+def test_real_batch_step_reports_slots_and_suffixes(sim_dataset, tmp_path, capsys):
+    from nlcap.cli import main as nlcap
+
+    mod = load_bench("real_batch_step")
+    ds = tmp_path / "ds"
+    shutil.copytree(sim_dataset, ds)
+    with pytest.raises(SystemExit):  # not annotated yet: refused, with the command to run
+        mod.main(["--data", str(ds), "--batches", "1", "--scenes", "4"])
+    assert "nlcap annotate" in capsys.readouterr().err
+    assert nlcap(["annotate", str(ds)]) == 0
+    with pytest.raises(SystemExit):  # more scenes than the dataset has
+        mod.main(["--data", str(ds), "--batches", "100", "--scenes", "32"])
+    assert "need 3200" in capsys.readouterr().err
+    assert mod.main(["--data", str(ds), "--batches", "2", "--scenes", "4", "--reps", "1",
+                     "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    from nlcap.data import SceneDataset, select_agents
+
+    scenes = SceneDataset(ds).scenes(range(8))
+    assert out["real"]["agents"] == sum(len(select_agents(s, 4)) for s in scenes)
+    assert out["real"]["agents_per_slot"] == round(out["real"]["agents"] / 32, 3)
+    assert out["bench"]["agents_per_slot"] == 1.0 and out["bench"]["agents"] == 32
+    for r in out.values():
+        assert r["agents_per_s"] > 0 and 0.0 <= r["suffix_padding"] < 1.0
