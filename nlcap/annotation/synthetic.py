@@ -1924,7 +1924,9 @@ def _yield(ch: _Chunk, cfg: SyntheticConfig, pairs, speed: np.ndarray, lane=None
            debug: dict | None = None, heading: np.ndarray | None = None):
     """Yield segments: the target reaches the area where its path meets the other's more
     than ``yield_time_gap`` after the other, slowing on its approach. Paths are the window
-    trajectories at ``yield_time_step``, extended along the lane graph in junctions."""
+    trajectories at ``yield_time_step``, extended along the lane graph in junctions; where
+    the target's lane forks ahead, per ``yield_fork`` (one path per way on: a pair is
+    tested once per path of its target and yields on every one, or on any one)."""
     i, j = pairs
     T, t0, dt = ch.T, ch.t0, ch.dt
     if heading is None:
