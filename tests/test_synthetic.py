@@ -356,6 +356,32 @@ def test_yield_extension_from_a_lane_leading_into_a_junction():
     assert "Yield" not in seg_tokens(ann)
 
 
+def test_yield_needs_the_target_slowest_while_it_waits():
+    """The target's least speed on its approach must come at most ``yield_wait_lag`` after
+    the other reaches the shared area: a target still slowing long after the other passed
+    slows for its own reasons (a turn), not for the other."""
+    a = Lane("A", np.array([[-100.0, 0.0], [-6.0, 0.0]]), successors=("I",))
+    i_ = Lane("I", np.array([[-6.0, 0.0], [0.0, 0.0], [6.0, 0.0]]), is_intersection=True,
+              predecessors=("A",), successors=("B",))
+    b = Lane("B", np.array([[6.0, 0.0], [100.0, 0.0]]), predecessors=("I",))
+    target, other = _junction_target()  # slowest from step 38 on; the other crosses at 15
+
+    def yields(cfg, tr=target):
+        ann = annotate([make_scene([tr, other], [a, i_, b])], cfg, return_segments=True)
+        return [(tk, r) for tk, s, e, r in ann.segments[0][0] if tk == "Yield"]
+
+    assert SyntheticConfig().yield_wait_lag == 3.0
+    assert yields(SyntheticConfig()) == [("Yield", 1)]  # 2.3 s after the other
+    assert yields(SyntheticConfig(yield_wait_lag=2.0)) == []
+    # the same approach, slowing 1.5 s later: slowest at the last step, 3.4 s after the other
+    t = np.arange(T)
+    v = np.clip(8.0 - 0.25 * np.maximum(t - 25, 0), 1.0, None)
+    x = np.cumsum(v * DT)
+    late = np.stack([x - x[-1] - 3.0, np.zeros(T)], 1)
+    assert yields(SyntheticConfig(), late) == []
+    assert yields(SyntheticConfig(yield_wait_lag=5.0), late) == [("Yield", 1)]
+
+
 def _fork_scene(ways="SL"):
     """A target waiting at x = -4.5 on lane A, which forks into junction lanes ``ways``: S
     (straight) and L (left) both cross the other's path (x = 2, passed at step 15); R (a
@@ -374,15 +400,15 @@ def _fork_scene(ways="SL"):
 
 def test_yield_at_a_fork_ahead_of_the_stop_line():
     """A target waiting on a lane that forks into junction lanes: its way on is unknown.
-    ``yield_fork="every"`` (the default) extends its path along each way and says Yield
-    only if every way meets the other's path after the other; ``"any"`` if one does;
+    ``yield_fork="any"`` (the default) extends its path along each way and says Yield if
+    one way meets the other's path after the other; ``"every"`` only if every way does;
     ``"stop"`` (the labeller before) ends the path at the fork: no Yield."""
     def yields(ways, fork):
         ann = annotate([_fork_scene(ways)], SyntheticConfig(yield_fork=fork),
                        return_segments=True)
         return [(tk, r) for tk, s, e, r in ann.segments[0][0] if tk == "Yield"]
 
-    assert SyntheticConfig().yield_fork == "every"
+    assert SyntheticConfig().yield_fork == "any"
     # both ways on cross the other's path
     assert yields("SL", "every") == yields("SL", "any") == [("Yield", 1)]
     assert yields("SL", "stop") == []

@@ -53,7 +53,9 @@ Yield Agent#k       paths meet (within ``yield_buffer``, or cross), the other ag
                     meeting area more than ``yield_time_gap`` before the target, both approach
                     from more than ``yield_prefix`` away, the other agent starts more than
                     ``yield_initial_distance`` from the target's approach, and the target slows
-                    on its approach (drops by ``yield_min_slowdown`` or nearly stops). Paths
+                    on its approach (drops by ``yield_min_slowdown`` or nearly stops), slowest
+                    at most ``yield_wait_lag`` after the other reaches the area (it waits for
+                    the other, rather than slowing for its own turn after it passed). Paths
                     are the window trajectories at ``yield_time_step``; with a map, at a
                     junction they are extended along the lane graph (``yield_extend`` metres,
                     arrival times extrapolated) because the meeting area often lies beyond
@@ -62,9 +64,9 @@ Yield Agent#k       paths meet (within ``yield_buffer``, or cross), the other ag
                     nearest lane is often another connection's) through unique successors
                     (predecessors), where that chain holds a junction lane, so also from a
                     lane leading into one. Where the target's lane forks ahead (a vehicle
-                    at the stop line: its way on is not known yet), ``yield_fork="every"``
-                    extends its path along each way on and needs every one to meet the
-                    other's as above ("any": one; "stop": the path ends at the fork). The
+                    at the stop line: its way on is not known yet), ``yield_fork="any"``
+                    extends its path along each way on and needs one to meet the other's as
+                    above ("every": each; "stop": the path ends at the fork). The
                     segment runs from the other agent's arrival to the target's.
 ==================  ==========================================================================
 
@@ -180,12 +182,15 @@ class SyntheticConfig:
     yield_slow_window: float = 3.0  # seconds before the target reaches the meeting area
     yield_min_slowdown: float = 1.0  # m/s speed drop within that window ...
     yield_stop_speed: float = 0.5  # ... or a minimum speed below this
+    yield_wait_lag: float = 3.0  # s; the target's least speed on that approach comes at most
+    #   this long after the other reaches the shared area: it waits for the other rather than
+    #   slowing for its own turn (a lag longer than the window turns the test off)
     yield_time_step: float = 0.2  # s; paths are compared at this resolution (>= dt)
     yield_extend: float = 20.0  # m; paths extended along junction lanes beyond the window
     yield_extend_speed: float = 2.0  # m/s; least speed assumed on those extensions
     yield_extend_spacing: float = 3.0  # m between points of an extension
-    yield_fork: str = "every"  # at a fork ahead: "stop" the path there, or extend it along
-    #   every way on and say Yield if the target yields on "every" one (or on "any" one)
+    yield_fork: str = "any"  # at a fork ahead: "stop" the path there, or extend it along
+    #   every way on and say Yield if the target yields on "any" one (or on "every" one)
     yield_lane_heading: float = 45.0  # deg; an extension starts on a lane running within
     #   this of the agent's heading (inside junctions the nearest lane often does not)
     # -- the description
@@ -2047,11 +2052,15 @@ def _yield(ch: _Chunk, cfg: SyntheticConfig, pairs, speed: np.ndarray, lane=None
         drop = np.where(win, runmax - v, -np.inf).max(1)
         vmin = np.where(win, v, np.inf).min(1)
         slow_ok = (drop >= cfg.yield_min_slowdown) | (vmin < cfg.yield_stop_speed)
-        y = has_i & has_j & gap_ok & future & pre_ok & init_ok & slow_ok
+        # ... and it is slowest while it waits for the other: its least speed there (the
+        # first step of it) comes at most yield_wait_lag after the other reaches the area
+        slowest = np.argmin(np.where(win, v, np.inf), 1)
+        wait_ok = slowest <= tj_e + cfg.yield_wait_lag / dt
+        y = has_i & has_j & gap_ok & future & pre_ok & init_ok & slow_ok & wait_ok
         return y, ti_e, tj_e, dict(i=i, j=j, has_i=has_i, has_j=has_j, si=ti_e, sj=tj_e,
                                    gap_ok=gap_ok, future=future, pre_ok=pre_ok,
-                                   init_ok=init_ok, slow_ok=slow_ok, drop=drop, vmin=vmin,
-                                   dstart=dstart)
+                                   init_ok=init_ok, slow_ok=slow_ok, wait_ok=wait_ok,
+                                   drop=drop, vmin=vmin, dstart=dstart, slowest=slowest)
 
     i_, j_, pi_, vi_, ti_, pj_, vj_, tj_ = i, j, pi, vi, ti, pj, vj, tj
     if pair is None or debug is not None or cfg.yield_fork != "every" or not _YIELD_TWO_PASS:
