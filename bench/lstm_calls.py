@@ -27,6 +27,8 @@ def main(argv=None) -> int:
     p.add_argument("--reps", type=int, default=40)
     p.add_argument("--json", action="store_true")
     a = p.parse_args(argv)
+    if min(a.steps + a.rows) < 1 or a.reps < 1:
+        p.error("--steps, --rows and --reps must be at least 1")
 
     import torch
 

@@ -47,7 +47,15 @@ def main(argv=None) -> int:
     from nlcap.model import NlcapConfig
     from nlcap.model.decoder import LanguageContext
 
-    ds = SceneDataset(a.data)
+    for name in ("batches", "scenes", "reps"):
+        if getattr(a, name) < 1:
+            p.error(f"--{name} must be at least 1, got {getattr(a, name)}")
+    from nlcap.data import DatasetError
+
+    try:
+        ds = SceneDataset(a.data)
+    except DatasetError as e:
+        p.error(str(e))
     n = a.batches * a.scenes
     if len(ds) < n:
         p.error(f"{a.data} has {len(ds)} scenes, {a.batches} batches of {a.scenes} need {n}")

@@ -17,6 +17,9 @@ def test_lstm_calls_times_both_kernels(capsys):
     out = json.loads(capsys.readouterr().out)
     assert set(out) == {"fused_1x5", "cell_1x5", "fused_3x5", "cell_3x5"}
     assert all(v > 0 for v in out.values())
+    with pytest.raises(SystemExit):
+        mod.main(["--steps", "0"])
+    assert "at least 1" in capsys.readouterr().err
 
 
 def test_real_batch_step_reports_slots_and_suffixes(sim_dataset, tmp_path, capsys):
@@ -25,6 +28,12 @@ def test_real_batch_step_reports_slots_and_suffixes(sim_dataset, tmp_path, capsy
     mod = load_bench("real_batch_step")
     ds = tmp_path / "ds"
     shutil.copytree(sim_dataset, ds)
+    with pytest.raises(SystemExit):  # not a dataset
+        mod.main(["--data", str(tmp_path / "missing")])
+    assert "not an nlcap dataset" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        mod.main(["--data", str(ds), "--scenes", "0"])
+    assert "--scenes must be at least 1" in capsys.readouterr().err
     with pytest.raises(SystemExit):  # not annotated yet: refused, with the command to run
         mod.main(["--data", str(ds), "--batches", "1", "--scenes", "4"])
     assert "nlcap annotate" in capsys.readouterr().err

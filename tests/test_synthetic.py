@@ -371,9 +371,9 @@ def test_yield_needs_the_target_slowest_while_it_waits():
         return [(tk, r) for tk, s, e, r in ann.segments[0][0] if tk == "Yield"]
 
     assert SyntheticConfig().yield_wait_lag == 3.0
-    assert yields(SyntheticConfig()) == [("Yield", 1)]  # 2.3 s after the other
+    assert yields(SyntheticConfig()) == [("Yield", 1)]  # 2.1 s after the other
     assert yields(SyntheticConfig(yield_wait_lag=2.0)) == []
-    # the same approach, slowing 1.5 s later: slowest at the last step, 3.4 s after the other
+    # the same approach, slowing 1.5 s later: slowest near the end, 3.2 s after the other
     t = np.arange(T)
     v = np.clip(8.0 - 0.25 * np.maximum(t - 25, 0), 1.0, None)
     x = np.cumsum(v * DT)
@@ -383,15 +383,20 @@ def test_yield_needs_the_target_slowest_while_it_waits():
 
 
 def _fork_scene(ways="SL"):
-    """A target waiting at x = -4.5 on lane A, which forks into junction lanes ``ways``: S
-    (straight) and L (left) both cross the other's path (x = 2, passed at step 15); R (a
-    right turn) never comes near it."""
+    """A target waiting at x = -4.5 on lane A, which forks into lanes ``ways``: S (straight)
+    and L (left) both cross the other's path (x = 2, passed at step 15); R (a right turn)
+    never comes near it; Q passes within about 0.9 m of the other's start, near enough for
+    the box test but not to meet it; N is R's shape but not a junction lane."""
     lanes = {"S": Lane("S", np.array([[-1.0, 0.0], [3.0, 0.0], [8.0, 0.0]]),
                        is_intersection=True, predecessors=("A",)),
              "L": Lane("L", np.array([[-1.0, 0.0], [1.5, 0.5], [2.5, 3.0], [3.0, 10.0]]),
                        is_intersection=True, predecessors=("A",)),
              "R": Lane("R", np.array([[-1.0, 0.0], [-0.5, -3.0], [-0.5, -10.0]]),
-                       is_intersection=True, predecessors=("A",))}
+                       is_intersection=True, predecessors=("A",)),
+             "Q": Lane("Q", np.array([[-1.0, 0.0], [0.0, -10.0], [4.0, -18.0]]),
+                       is_intersection=True, predecessors=("A",)),
+             "N": Lane("N", np.array([[-1.0, 0.0], [-0.5, -3.0], [-0.5, -10.0]]),
+                       predecessors=("A",))}
     a = Lane("A", np.array([[-100.0, 0.0], [-1.0, 0.0]]), successors=tuple(ways))
     target, other = _junction_target()
     target = target - np.array([1.5, 0.0])
@@ -415,6 +420,12 @@ def test_yield_at_a_fork_ahead_of_the_stop_line():
     # the right turn never comes near it
     assert yields("SLR", "every") == yields("RSL", "every") == []
     assert yields("SLR", "any") == yields("RSL", "any") == [("Yield", 1)]
+    # a way that passes the box test but never meets the other's path
+    assert yields("SQ", "every") == yields("QS", "every") == []
+    assert yields("SQ", "any") == yields("QS", "any") == [("Yield", 1)]
+    # a way on that is no junction lane is a way on all the same
+    assert yields("SN", "every") == yields("NS", "every") == []
+    assert yields("SN", "any") == [("Yield", 1)]
     for fork in syn.YIELD_FORKS:  # one way on (no fork): the settings agree
         assert yields("S", fork) == [("Yield", 1)]
     with pytest.raises(ValueError, match="yield_fork"):
@@ -427,8 +438,9 @@ def test_yield_fork_every_in_two_passes_is_one_pass(sim_dataset, monkeypatch):
     where the first path yields and a later one does not (or does)."""
     from nlcap.data import load_scenes
 
-    scenes = list(load_scenes(sim_dataset)) + [_fork_scene(w) for w in
-                                               ("SL", "LS", "SLR", "RSL", "LRS", "S", "R")]
+    scenes = list(load_scenes(sim_dataset)) + [
+        _fork_scene(w) for w in ("SL", "QS", "SQ", "LS", "SLR", "RSL", "LRS", "S", "R", "QSL",
+                                 "SN", "RS")]
     cfg = SyntheticConfig(yield_fork="every")
     got = annotate(scenes, cfg, seed=2, return_segments=True)
     monkeypatch.setattr(syn, "_YIELD_TWO_PASS", False)

@@ -54,8 +54,9 @@ Yield Agent#k       paths meet (within ``yield_buffer``, or cross), the other ag
                     from more than ``yield_prefix`` away, the other agent starts more than
                     ``yield_initial_distance`` from the target's approach, and the target slows
                     on its approach (drops by ``yield_min_slowdown`` or nearly stops), slowest
-                    at most ``yield_wait_lag`` after the other reaches the area (it waits for
-                    the other, rather than slowing for its own turn after it passed). Paths
+                    (within ``yield_stop_speed`` of its least speed) at most ``yield_wait_lag``
+                    after the other reaches the area (it waits for the other, rather than
+                    slowing for its own turn after it passed). Paths
                     are the window trajectories at ``yield_time_step``; with a map, at a
                     junction they are extended along the lane graph (``yield_extend`` metres,
                     arrival times extrapolated) because the meeting area often lies beyond
@@ -182,9 +183,10 @@ class SyntheticConfig:
     yield_slow_window: float = 3.0  # seconds before the target reaches the meeting area
     yield_min_slowdown: float = 1.0  # m/s speed drop within that window ...
     yield_stop_speed: float = 0.5  # ... or a minimum speed below this
-    yield_wait_lag: float = 3.0  # s; the target's least speed on that approach comes at most
-    #   this long after the other reaches the shared area: it waits for the other rather than
-    #   slowing for its own turn (a lag longer than the window turns the test off)
+    yield_wait_lag: float = 3.0  # s; the target's least speed on that approach (its first
+    #   step within yield_stop_speed of it) comes at most this long after the other reaches
+    #   the shared area: it waits for the other rather than slowing for its own turn (100 s,
+    #   longer than any gap between the two arrivals, turns the test off)
     yield_time_step: float = 0.2  # s; paths are compared at this resolution (>= dt)
     yield_extend: float = 20.0  # m; paths extended along junction lanes beyond the window
     yield_extend_speed: float = 2.0  # m/s; least speed assumed on those extensions
@@ -1627,8 +1629,9 @@ def _chain_polys(lane, starts: np.ndarray, forward: bool, fan: bool = False
     successors, else predecessors; depth 2, only a unique touching one; with ``fan``, every
     touching one, a chain per way), walked from the start lane's side (backward: reversed),
     padded to one length by repeating its last point. Only chains that hold a junction lane
-    count. Returns (the rows of ``starts`` that have such a chain, once per chain and in
-    order, their polylines [m, L, 2] float64)."""
+    count (with ``fan``: every chain of a start one of whose chains does). Returns (the rows
+    of ``starts`` that have such a chain, once per chain and in order, their polylines
+    [m, L, 2] float64)."""
     pts, off, is_int, graph = lane["pts"], lane["pt_off"], lane["is_int"], lane["graph"]
     if "ends" not in lane:  # first and last point of every lane (both directions use them)
         lane["ends"] = (pts[off[:-1]], pts[off[1:] - 1])
@@ -1674,8 +1677,9 @@ def _chain_polys(lane, starts: np.ndarray, forward: bool, fan: bool = False
     if len(chain) == nu:  # one chain per unique start
         rows = np.nonzero(has_int[inv])[0]
         ch_r = chain[inv[rows]]  # [m, 3]
-    else:  # the chains of each start row, in chain order
-        keep = np.nonzero(has_int)[0]
+    else:  # the chains of each start row, in chain order: all its ways on, where one of
+        # them holds a junction lane (a way on without one is a way on all the same)
+        keep = np.nonzero((np.bincount(cu[has_int], minlength=nu) > 0)[cu])[0]
         keep = keep[np.argsort(cu[keep], kind="stable")]
         n_u = np.bincount(cu[keep], minlength=nu)
         off_u = np.concatenate([[0], np.cumsum(n_u)])
@@ -2052,9 +2056,10 @@ def _yield(ch: _Chunk, cfg: SyntheticConfig, pairs, speed: np.ndarray, lane=None
         drop = np.where(win, runmax - v, -np.inf).max(1)
         vmin = np.where(win, v, np.inf).min(1)
         slow_ok = (drop >= cfg.yield_min_slowdown) | (vmin < cfg.yield_stop_speed)
-        # ... and it is slowest while it waits for the other: its least speed there (the
-        # first step of it) comes at most yield_wait_lag after the other reaches the area
-        slowest = np.argmin(np.where(win, v, np.inf), 1)
+        # ... and it is slowest while it waits for the other: its least speed there comes
+        # at most yield_wait_lag after the other reaches the area (the first step within
+        # yield_stop_speed of that least speed, so that jitter while stopped cannot move it)
+        slowest = np.argmax(win & (v <= vmin[:, None] + cfg.yield_stop_speed), 1)
         wait_ok = slowest <= tj_e + cfg.yield_wait_lag / dt
         y = has_i & has_j & gap_ok & future & pre_ok & init_ok & slow_ok & wait_ok
         return y, ti_e, tj_e, dict(i=i, j=j, has_i=has_i, has_j=has_j, si=ti_e, sj=tj_e,
@@ -2065,8 +2070,8 @@ def _yield(ch: _Chunk, cfg: SyntheticConfig, pairs, speed: np.ndarray, lane=None
     i_, j_, pi_, vi_, ti_, pj_, vj_, tj_ = i, j, pi, vi, ti, pj, vj, tj
     if pair is None or debug is not None or cfg.yield_fork != "every" or not _YIELD_TWO_PASS:
         y, ti_e, tj_e, dbg = meets(slice(None))
-        if debug is not None:
-            debug.update(dbg)
+        if debug is not None:  # one row per (pair, path); ``pair``: its pair (None: one each)
+            debug.update(dbg, pair=pair)
     else:
         # "every": the first path of each pair, then the other paths only of the pairs
         # that yield on it (the rest cannot yield on every path)
