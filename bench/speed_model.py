@@ -28,6 +28,12 @@ CPU time instead of the wall clock (less disturbed still).
   False``, the plain computation), beside it for the speed-up of that exact shortcut (every
   agent of the bench's batch has a description; where fewer have one, as on real data, the
   shortcut gains less).
+  ``train_agents_per_s_trainer_schedule_1thread``: what ``nlcap train`` gets through per
+  second of its steps with the GAN on (its default): it alternates by batch, a generator
+  step (the one above) on even batches and a discriminator step on odd ones (the
+  trainer's model predicts that batch's fakes without gradient, then the discriminator
+  learns real against fake), so this is the agents of two batches over one step of each
+  (validation and batching not included).
 - ``predict_scenes_per_s_1thread``: :meth:`NlcapModel.predict` on 32 Scenes, N = 6
   (collation and the world-frame transform included).
 - ``infer_agents_per_s_reference_1thread`` / ``..._described_reference_1thread``: the
@@ -266,6 +272,25 @@ def run(quick: bool) -> dict[str, float]:
             opt.step()
         return _best(step, reps, clock)
 
+    def train_pair(m, batch):
+        """A generator step and then a discriminator step, each with its own Adam, as
+        ``nlcap train`` alternates them by batch (the discriminator's step predicts its
+        fakes without gradient)."""
+        m.train()
+        opt_g = torch.optim.Adam(m.generator_parameters(), 1e-3)
+        opt_d = torch.optim.Adam(m.discriminator_parameters(), 2.5e-4)
+
+        def pair():
+            lo = m.compute_losses(batch)
+            opt_g.zero_grad()
+            lo.total.backward()
+            opt_g.step()
+            ld = m.discriminator_loss(batch)
+            opt_d.zero_grad()
+            ld.backward()
+            opt_d.step()
+        return _best(pair, reps)
+
     agents = lambda b: float(b.agent_mask.sum())  # noqa: E731
     m = models["ours"]
     n = torch.get_num_threads()
@@ -286,6 +311,8 @@ def run(quick: bool) -> dict[str, float]:
         out["train_agents_per_s_batch128_1thread"] = agents(b128) / train(m, b128)
         mt = _trainer_model(vocab)
         out["train_agents_per_s_trainer_defaults_1thread"] = agents(small) / train(mt, small)
+        out["train_agents_per_s_trainer_schedule_1thread"] = \
+            2 * agents(small) / train_pair(mt, small)
         NlcapModel.skip_fixed_sampling = False
         try:
             mt = _trainer_model(vocab)
