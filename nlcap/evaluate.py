@@ -86,6 +86,9 @@ def evaluate(ds: SceneDataset, model=None, *, split: str = "test", seed: int = 0
     # other metrics stay what they are without them
     g_ref = torch.Generator().manual_seed(seed + 1_000_003)
     rng = np.random.default_rng(seed)
+    # entropies need N >= 2 samples, the paper's KDE N >= 3 (see nlcap.metrics)
+    n_paper_ok = model is not None and n_samples >= 3
+    ent_ok = model is not None and n_samples >= (3 if entropy_mode == "paper" else 2)
     if model is not None:
         model.eval()
     per: dict[str, list] = {k: [] for k in ("ade1i", "fde1i", "ade3i", "fde3i", "ade1a", "fde1a",
@@ -127,10 +130,12 @@ def evaluate(ds: SceneDataset, model=None, *, split: str = "test", seed: int = 0
             pad = model(b, n_samples, generator=g, noise_scale=noise_scale,
                         descriptions=torch.zeros_like(greedy_ids))
             sel_pred = cond.trajectories.numpy()
-            e_pad = M.sample_entropy(pad.trajectories.numpy(), hz["3s"], entropy_mode)
-            per["ent_pad"].append(e_pad[am])
-            # the N joint samples, each decoded from its own sampled sentence
-            per["ent_joint"].append(M.sample_entropy(pred, hz["3s"], entropy_mode)[am])
+            if ent_ok:
+                # the paper mode's jitter comes from the seeded stream (the kde mode draws none)
+                e_pad = M.sample_entropy(pad.trajectories.numpy(), hz["3s"], entropy_mode, rng)
+                per["ent_pad"].append(e_pad[am])
+                # the N joint samples, each decoded from its own sampled sentence
+                per["ent_joint"].append(M.sample_entropy(pred, hz["3s"], entropy_mode, rng)[am])
         described = None if b.tokens is None else b.has_tokens.numpy() & am
         if described is not None:
             per["ade3_desc"].append(ade3[described])
@@ -150,8 +155,12 @@ def evaluate(ds: SceneDataset, model=None, *, split: str = "test", seed: int = 0
                         fde_ref = np.where(described, fde, np.nan)
             per["fde3_ref_all"].append(fde_ref[am])  # aligned with ref_for_agent
         if sel_pred.shape[2] >= 2:
-            per["ent"].append(M.sample_entropy(sel_pred, hz["3s"], entropy_mode)[am])
-            per["ent_paper"].append(M.sample_entropy(sel_pred, hz["3s"], "paper", rng)[am])
+            e_paper = M.sample_entropy(sel_pred, hz["3s"], "paper", rng)[am] if n_paper_ok \
+                else np.full(int(am.sum()), np.nan)
+            per["ent_paper"].append(e_paper)
+            if ent_ok:  # in the paper mode the same values (one jitter draw, not two)
+                per["ent"].append(e_paper if entropy_mode == "paper" else
+                                  M.sample_entropy(sel_pred, hz["3s"], entropy_mode)[am])
             per["nll"].append(M.kde_nll(sel_pred, fut, fv, hz["3s"])[am])
         if tokens is not None:
             for r, row in enumerate(rows):
@@ -185,7 +194,9 @@ def evaluate(ds: SceneDataset, model=None, *, split: str = "test", seed: int = 0
         res["entropy"] = M.nanmean_count(cat["ent"])[0]
         res["entropy_mode"] = entropy_mode
         res["entropy_units"] = "nats"
+    if cat["ent_paper"].size and n_paper_ok:
         res["entropy_paper_nats"] = M.nanmean_count(cat["ent_paper"])[0]
+    if cat["nll"].size:
         res["kde_nll"] = M.nanmean_count(cat["nll"])[0]
     if lang and cat["ent_pad"].size:
         res["info_gain_bits"] = M.info_gain_bits(cat["ent_pad"], cat["ent"])

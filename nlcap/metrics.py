@@ -25,7 +25,9 @@ Entropy of the sampled futures (units named in the result)
       sampled points (metres) get N(0, 1) jitter, a Gaussian KDE with Scott's bandwidth is
       fitted (as ``scipy.stats.gaussian_kde``), and the value is ``-sum_i p(x_i) ln p(x_i)``
       over the samples, in nats, averaged over steps and agents. Not an entropy estimate in
-      the strict sense, but comparable with the paper's table.
+      the strict sense, but comparable with the paper's table. It needs N >= 3: two points
+      in 2-D always give a singular sample covariance (scipy then returns values near
+      -1e9 instead of failing), so fewer samples are refused.
     * ``"kde"``: the resubstitution estimate ``-(1/N) sum_i ln p(x_i)`` of the differential
       entropy with the same KDE (no jitter; a 0.01 m^2 floor on the covariance), in nats.
 
@@ -35,6 +37,12 @@ Entropy of the sampled futures (units named in the result)
 KDE NLL (Trajectron++ style)
     Per future step, a Gaussian KDE (Scott) over the N samples, evaluated at the ground truth,
     log density clipped below at -20, averaged over steps; reported as the negative, in nats.
+    Unlike Trajectron++'s ``scipy.stats.gaussian_kde`` the kernel's covariance has a floor of
+    0.01 m^2 added (as the ``kde`` entropy), so that N identical samples (a deterministic
+    model, or latent noise scaled to 0) have a finite density instead of a singular
+    kernel; for samples spread by a few centimetres this makes the NLL higher than
+    Trajectron++'s (6 points drawn with a 5 cm standard deviation, ``default_rng(0)``, scored
+    at their mean: -2.58 nats against scipy's -4.46).
 """
 
 from __future__ import annotations
@@ -179,6 +187,8 @@ def content_word_recall(pred: Sequence[Sequence[str]], refs: Sequence[Sequence[S
     With several references per agent, a word counts as recalled if the prediction holds it;
     every reference's content words are counted (micro average).
     """
+    if len(pred) != len(refs):
+        raise ValueError(f"{len(pred)} predictions for {len(refs)} reference lists")
     hit = total = 0
     for p, rs in zip(pred, refs):
         ps = set(p)
@@ -249,6 +259,9 @@ def sample_entropy(samples: np.ndarray, horizon: int, mode: str = "paper",
     x = np.asarray(samples, np.float64)[..., : horizon + 1, :]
     if x.shape[-3] < 2:
         raise ValueError("entropy needs at least 2 samples per agent")
+    if mode == "paper" and x.shape[-3] < 3:
+        raise ValueError("the paper's entropy needs at least 3 samples per agent (two points "
+                         "in 2-D give a singular KDE covariance)")
     x = np.moveaxis(x, -2, -3)  # [..., T, N, 2]
     if mode == "paper":
         rng = rng or np.random.default_rng(0)
@@ -292,9 +305,13 @@ def per_token_breakdown(values: np.ndarray, refs: Iterable[Sequence[str]]) -> di
 
     Returns ``{token: {"mean": float, "count": int}}``; NaN values are excluded.
     """
+    values = np.asarray(values, np.float64)
+    refs = list(refs)
+    if len(values) != len(refs):
+        raise ValueError(f"{len(values)} values for {len(refs)} reference lists")
     sums: dict[str, float] = {}
     counts: dict[str, int] = {}
-    for v, r in zip(np.asarray(values, np.float64), refs):
+    for v, r in zip(values, refs):
         if not np.isfinite(v):
             continue
         for tok in set(r):

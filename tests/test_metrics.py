@@ -148,3 +148,20 @@ def test_per_token_breakdown():
     out = M.per_token_breakdown(np.array([1.0, 3.0, np.nan]),
                                 [["TurnLeft"], ["TurnLeft", "Stop"], ["Stop"]])
     assert out == {"Stop": {"mean": 3.0, "count": 1}, "TurnLeft": {"mean": 2.0, "count": 2}}
+
+
+def test_refusals_and_the_nll_floor():
+    rng = np.random.default_rng(3)
+    two = rng.normal(size=(1, 2, 3, 2))
+    with pytest.raises(ValueError, match="at least 3 samples"):
+        M.sample_entropy(two, 2, "paper", rng)
+    assert np.isfinite(M.sample_entropy(two, 2, "kde")).all()  # the 0.01 m^2 floor
+    with pytest.raises(ValueError, match="1 predictions for 2 reference lists"):
+        M.content_word_recall([["a"]], [[["a"]], [["b"]]])
+    with pytest.raises(ValueError, match="2 values for 1 reference lists"):
+        M.per_token_breakdown(np.array([1.0, 2.0]), [["Stop"]])
+    # N identical samples: a finite NLL through the floor (scipy's KDE is singular there)
+    same = np.zeros((6, 2, 2))
+    nll = M.kde_nll(same, np.zeros((2, 2)), np.ones(2, bool), 1)
+    # the density of N(0, 0.01 I) at its mean: -ln(1 / (2 pi 0.01)) nats
+    assert np.isclose(nll, -np.log(1 / (2 * np.pi * 0.01)))

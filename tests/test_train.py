@@ -65,6 +65,23 @@ def test_language_model_trains_and_evaluates(tiny, tmp_path):
     # determinism for a seed
     assert evaluate_run(str(tmp_path / "ours"), ds, split="all") == res
     assert res["noise_scale"] == 1.0
+    # the paper mode: its jitter follows the seed, and its entropy is entropy_paper_nats
+    run = str(tmp_path / "ours")
+    p0 = evaluate_run(run, ds, split="all", entropy_mode="paper")
+    p1 = evaluate_run(run, ds, split="all", entropy_mode="paper", seed=1)
+    for r in (p0, p1):
+        assert r["entropy_mode"] == "paper" and r["entropy"] == r["entropy_paper_nats"]
+        assert np.isfinite(r["info_gain_bits"]) and np.isfinite(r["info_gain_joint_bits"])
+    assert p0["entropy"] != p1["entropy"]
+    assert p0["minFDE@3s"] == res["minFDE@3s"]  # the jitter draws nothing the samples use
+    # too few samples for an entropy: the rest is still evaluated
+    one = evaluate_run(run, ds, split="all", n_samples=1)
+    assert np.isfinite(one["minFDE@3s"]) and one["n_samples"] == 1
+    assert not {"entropy", "entropy_paper_nats", "info_gain_bits"} & set(one)
+    two = evaluate_run(run, ds, split="all", n_samples=2)  # kde: fine; paper: needs 3
+    assert np.isfinite(two["entropy"]) and np.isfinite(two["info_gain_bits"])
+    assert "entropy_paper_nats" not in two
+    assert "entropy" not in evaluate_run(run, ds, split="all", n_samples=2, entropy_mode="paper")
 
 
 def test_noise_scale_shrinks_the_spread(tiny, tmp_path):
