@@ -176,3 +176,115 @@ def test_vector_map_lanes(tmp_path):
     bad.write_text(MAP_XML)
     with pytest.raises(BadInput, match="cannot tell the city"):
         list(reader.results(f, map=str(bad)))
+
+
+# ------------------------------------------------------------ review fixes (readers)
+def test_lanes_are_chosen_at_each_windows_t0(tmp_path):
+    """Lanes were chosen around the AGENT at log step 19 whatever the window: with --past 10
+    by a future position, and the same lanes for every --stride window."""
+    from nlcap.sources.common import Window
+
+    nodes, ways = [], []
+    for k in (9, 19, 39, 49):  # a 2 m lane under the AGENT at (k, 2) at step k
+        nodes += [f'<node id="{k}a" x="{k - 1.0}" y="2.0" />',
+                  f'<node id="{k}b" x="{k + 1.0}" y="2.0" />']
+        ways.append(f'<way lane_id="L{k}"><nd ref="{k}a" /><nd ref="{k}b" /></way>')
+    m = tmp_path / "pruned_argoverse_PIT_1_vector_map.xml"
+    m.write_text("<ArgoverseVectorMap>" + "".join(nodes + ways) + "</ArgoverseVectorMap>")
+    f = _write(tmp_path / "1.csv", _seq())
+
+    def lanes(w):
+        return [(s.meta.get("window_start", 0) + s.n_past - 1, [ln.id for ln in s.lanes])
+                for s in reader.scenes(f, w, map=str(m), map_radius=3.0)]
+
+    assert lanes(Window()) == [(19, ["L19"])]
+    assert lanes(Window(past=10, future=30)) == [(9, ["L9"])]
+    assert lanes(Window(past=10, future=10, stride=10)) == \
+        [(9, ["L9"]), (19, ["L19"]), (29, []), (39, ["L39"])]
+    assert lanes(Window(past=50, future=0)) == [(49, ["L49"])]
+
+
+@pytest.mark.parametrize("data, match", [
+    # one Latin-1 byte (0xe9) in CITY_NAME on file line 4
+    (lambda rows: (HEADER + "\n".join(rows[:2]) + "\n").encode()
+     + b"100.1,o9,OTHERS,1.0,2.0,P\xe9T\n" + ("\n".join(rows[2:]) + "\n").encode(),
+     r"line 4: not UTF-8 text \(byte 0xe9\)"),
+    # binary content: 0x0a and 0x0d before the first byte that is not UTF-8 (0x80)
+    (lambda rows: bytes(range(256)) * 4, r"line 3: not UTF-8 text \(byte 0x80\)"),
+])
+def test_non_utf8_csv_is_bad_input(tmp_path, data, match):
+    """pyarrow refused the file and the line locator then raised UnicodeDecodeError."""
+    f = tmp_path / "1.csv"
+    f.write_bytes(data(_seq()))
+    with pytest.raises(BadInput, match=match) as e:
+        list(reader.scenes(f))
+    assert str(e.value).startswith(str(f))
+    from nlcap.sources import convert
+
+    _write(tmp_path / "2.csv", _seq())
+    rep = convert(reader, tmp_path, tmp_path / "out", skip_bad=True)
+    assert (rep.read, rep.converted, rep.skipped[0]["kind"]) == (2, 1, "bad")
+
+
+@pytest.mark.parametrize("mutate, match", [
+    # header, 5 rows, two blank lines, 6 rows: a non-number X on file line 15
+    (lambda r: r[:5] + ["", ""] + r[5:11] + ["100.5,agent,AGENT,abc,2.0,PIT"] + r[11:],
+     r"line 15: X is not a number: 'abc'"),
+    # header, 3 rows, two blank lines, 17 rows: NaN X on file line 24
+    (lambda r: r[:3] + ["", ""] + r[3:20] + ["100.5,agent,AGENT,nan,2.0,PIT"] + r[20:],
+     r"line 24: X is empty or NaN"),
+    (lambda r: ["", ""] + r[:3] + [""] + r[3:9] + ["100.5,agent,AGENT,inf,2.0,PIT"] + r[9:],
+     r"line 14: X/Y not finite"),
+    (lambda r: r[:2] + [""] + r[2:6] + ["100.5,agent,AGENT,1.0"] + r[6:],
+     r"line 9: expected 6 columns, got 4"),
+    (lambda r: r[:4] + ["", "", ""] + r[4:] + [r[0]],
+     rf"line {len(_seq()) + 5}: second row for track agent at TIMESTAMP 100\.0$"),
+    (lambda r: [""] + r[:2] + [""] + [r[2].replace(",OTHERS,", ",ALIEN,")] + r[3:],
+     r"line 6: unknown OBJECT_TYPE 'ALIEN'"),
+])
+def test_line_numbers_count_blank_lines(tmp_path, mutate, match):
+    """pyarrow skips blank lines: the messages said row index + 2, and the locator counted
+    a blank line as a row of 0 columns ("line 7: expected 6 columns, got 0")."""
+    f = tmp_path / "1.csv"
+    f.write_text(HEADER + "\n".join(mutate(_seq())) + "\n")
+    with pytest.raises(BadInput, match=match):
+        list(reader.scenes(f))
+
+
+def test_blank_lines_alone_are_harmless(tmp_path):
+    rows = _seq()
+    (tmp_path / "a").mkdir()
+    (tmp_path / "b").mkdir()
+    _write(tmp_path / "a" / "1.csv", rows)
+    _write(tmp_path / "b" / "1.csv", rows[:5] + ["", ""] + rows[5:] + [""])
+    (want,) = list(reader.scenes(tmp_path / "a"))
+    (got,) = list(reader.scenes(tmp_path / "b"))
+    assert got.fingerprint() == want.fingerprint()
+
+
+def test_real_sequences_with_a_synthetic_map_default_window(tmp_path):
+    """Default settings: the lanes of each real sequence are still those within the radius of
+    the AGENT at log step 19 (what the reader gave before lanes were chosen per window)."""
+    from conftest import real_data
+
+    from nlcap.sources.argoverse1 import CityLanes, load_maps
+
+    av1 = real_data("argoverse1")
+    plain = list(reader.scenes(av1))
+    nodes, ways = [], []
+    for n, s in enumerate(plain):
+        for k in (0, 9, 19, 30, 49):
+            x, y = (float(v) for v in s.positions[0, k])
+            nodes += [f'<node id="{n}_{k}a" x="{x + 1.0}" y="{y + 1.0}" />',
+                      f'<node id="{n}_{k}b" x="{x + 6.0}" y="{y + 3.0}" />']
+            ways.append(f'<way lane_id="{n}_{k}"><nd ref="{n}_{k}a" /><nd ref="{n}_{k}b" /></way>')
+    text = "<ArgoverseVectorMap>" + "".join(nodes + ways) + "</ArgoverseVectorMap>"
+    mp = tmp_path / "maps"
+    mp.mkdir()
+    for city in ("PIT", "MIA"):
+        (mp / f"pruned_argoverse_{city}_1_vector_map.xml").write_text(text)
+    maps = load_maps(str(mp))
+    for s in reader.scenes(av1, map=str(mp), map_radius=3.0):
+        city: CityLanes = maps[s.meta["city"]]
+        want = city.near(np.asarray(s.positions[0, 19], np.float64), 3.0)
+        assert s.lanes == want and any(ln.id.endswith("_19") for ln in s.lanes)

@@ -124,3 +124,117 @@ def test_real_missing_column_copy(tmp_path):
     shutil.copy(next(AV2.glob("log_map_archive_*.json")), tmp_path)
     with pytest.raises(BadInput, match="missing column.*position_y"):
         list(reader.scenes(tmp_path))
+
+
+# ------------------------------------------------------------ review fixes (readers)
+def _set(tb, name, values):
+    return tb.set_column(tb.column_names.index(name), name, pa.array(values))
+
+
+@pytest.mark.parametrize("name, values, match", [
+    ("position_x", lambda v: [str(x) for x in v[:-1]] + ["abc"],
+     r"row 219: position_x is not a number: 'abc'"),
+    ("heading", lambda v: ["0.0"] * 5 + ["north"] + ["0.0"] * (len(v) - 6),
+     r"row 5: heading is not a number: 'north'"),
+    ("timestep", lambda v: [float(x) for x in v[:7]] + [7.5] + [float(x) for x in v[8:]],
+     r"row 7: timestep is not an integer: 7.5"),
+    ("object_category", lambda v: [str(x) for x in v[:3]] + ["x"] + [str(x) for x in v[4:]],
+     r"row 3: object_category is not an integer: 'x'"),
+])
+def test_numeric_column_that_does_not_cast(tmp_path, name, values, match):
+    """A numeric column stored as strings with one non-number escaped as a raw ValueError
+    (convert with skip_bad stopped and read nothing); a float timestep was truncated."""
+    tb = _table()
+    pq.write_table(_set(tb, name, values(tb.column(name).to_pylist())), tmp_path / "a.parquet")
+    with pytest.raises(BadInput, match=match) as e:
+        list(reader.scenes(tmp_path / "a.parquet"))
+    assert str(e.value).startswith(str(tmp_path / "a.parquet"))
+    from nlcap.sources import convert
+
+    pq.write_table(tb, tmp_path / "b.parquet")
+    rep = convert(reader, tmp_path, tmp_path / "out", skip_bad=True)
+    assert (rep.read, rep.converted, rep.skipped[0]["kind"]) == (2, 1, "bad")
+
+
+def test_numeric_columns_stored_as_strings_that_cast_load(tmp_path):
+    tb = _table()
+    (tmp_path / "a").mkdir()
+    (tmp_path / "b").mkdir()
+    pq.write_table(tb, tmp_path / "a" / "s.parquet")
+    for name in ("position_x", "velocity_y", "timestep"):
+        tb = _set(tb, name, [str(x) for x in tb.column(name).to_pylist()])
+    pq.write_table(tb, tmp_path / "b" / "s.parquet")
+    (want,) = list(reader.scenes(tmp_path / "a"))
+    (got,) = list(reader.scenes(tmp_path / "b"))
+    assert got.fingerprint() == want.fingerprint()
+
+
+def _map_doc(edit):
+    doc = {"lane_segments": {
+        "1": {"id": 1, "centerline": [{"x": 0, "y": 0}, {"x": 10, "y": 0}],
+              "is_intersection": False, "predecessors": [], "successors": [2]},
+        "2": {"id": 2, "centerline": [{"x": 10, "y": 0}, {"x": 15, "y": 0}],
+              "is_intersection": False, "predecessors": [1], "successors": []}}}
+    edit(doc["lane_segments"])
+    return json.dumps(doc)
+
+
+@pytest.mark.parametrize("edit, match", [
+    (lambda s: s["1"]["centerline"][1].update(x="abc"),
+     r"lane segment 1: centerline x/y is not a number"),
+    (lambda s: s["2"].update(successors=5),
+     r"lane segment 2: successors is a int \(5\), not a list"),
+    (lambda s: s["1"].update(predecessors="12"),
+     r"lane segment 1: predecessors is a str \('12'\), not a list"),
+])
+def test_bad_map_values(tmp_path, edit, match):
+    pq.write_table(_table(), tmp_path / f"scenario_{SID}.parquet")
+    m = tmp_path / f"log_map_archive_{SID}.json"
+    m.write_text(_map_doc(edit))
+    with pytest.raises(BadInput, match=match) as e:
+        list(reader.scenes(tmp_path))
+    assert str(e.value).startswith(str(m))
+
+
+def test_one_point_lanes_are_counted(tmp_path):
+    pq.write_table(_table(), tmp_path / f"scenario_{SID}.parquet")
+    (tmp_path / f"log_map_archive_{SID}.json").write_text(
+        _map_doc(lambda s: s["2"].update(centerline=[{"x": 1, "y": 1}])))
+    (s,) = list(reader.scenes(tmp_path))
+    assert [ln.id for ln in s.lanes] == ["1"] and s.meta["lanes_too_short"] == 1
+    _map(tmp_path / f"log_map_archive_{SID}.json")
+    (s,) = list(reader.scenes(tmp_path))
+    assert len(s.lanes) == 2 and "lanes_too_short" not in s.meta
+
+
+def test_another_scenarios_map_is_not_used(tmp_path):
+    """A scenario without its own map got the folder's only other map, silently."""
+    pq.write_table(_table(), tmp_path / f"scenario_{SID}.parquet")
+    _map(tmp_path / "log_map_archive_other.json")
+    with pytest.raises(BadInput, match=r"scenario_abc.parquet: scenario abc has no map "
+                                       r"log_map_archive_abc.json beside it; the folder has "
+                                       r"only other scenarios' maps: log_map_archive_other.json"):
+        list(reader.scenes(tmp_path))
+    _map(tmp_path / f"log_map_archive_{SID}.json")  # its own map: used
+    (s,) = list(reader.scenes(tmp_path))
+    assert len(s.lanes) == 2 and s.meta["map_file"] == f"log_map_archive_{SID}.json"
+
+
+def test_real_position_as_strings_with_a_bad_value(tmp_path):
+    """The review's repro: a.parquet (position_x as strings, the last one 'abc') beside the
+    unmodified real scenario."""
+    from conftest import real_data
+
+    from nlcap.sources import convert
+
+    src = next(real_data("argoverse2").glob("scenario_*.parquet"))
+    tb = pq.read_table(src)
+    d = tmp_path / "in"
+    d.mkdir()
+    shutil.copy(src, d / "b.parquet")
+    x = [str(v) for v in tb.column("position_x").to_pylist()]
+    pq.write_table(_set(tb, "position_x", x[:-1] + ["abc"]), d / "a.parquet")
+    rep = convert(reader, d, tmp_path / "out", skip_bad=True)
+    assert (rep.read, rep.converted, rep.scenes) == (2, 1, 1)
+    assert rep.skipped[0]["reason"] == f"{d / 'a.parquet'}: row {tb.num_rows - 1}: " \
+                                       "position_x is not a number: 'abc'"

@@ -127,3 +127,57 @@ def test_real_split_folder():
     assert all(not r.skipped for r in rs)
     ids = [s.scenario_id for r in rs for s in r.scenes]
     assert len(ids) == len(set(ids))
+
+
+# ------------------------------------------------------------ review fixes (readers)
+def _grid_rows(n=30):
+    return [(10 * k, p, 0.4 * k, float(p)) for k in range(n) for p in (1, 2)]
+
+
+@pytest.mark.parametrize("extra, at, match", [
+    ((85, 3, 1.0, 1.0), 40, r"line 41: frame 85 is off the file's grid of frames 0 \+ k \* 10"),
+    ((-5, 3, 1.0, 1.0), 7, r"line 8: frame -5 is off the file's grid of frames 0 \+ k \* 10"),
+    ((1000000, 3, 1.0, 1.0), 60,
+     (r"line 61: frame 1000000 is 999710 frames from the nearest other frame: the file would "
+      r"span 100001 steps")),
+    ((-900000, 3, 1.0, 1.0), 0, r"line 1: frame -900000 is 900000 frames from"),
+])
+def test_one_bad_frame_names_its_line(tmp_path, extra, at, match):
+    """One off-grid frame halved the gcd frame step, so every pedestrian had a hole at every
+    other step and the whole file was lost as 'unusable'; a frame typo such as 1000000 made
+    the file span 1e5 steps (seconds of window skips, huge arrays)."""
+    rows = _grid_rows()
+    f = _write(tmp_path / "x.txt", rows[:at] + [extra] + rows[at:])
+    (r,) = list(reader.results(f))
+    assert r.bad and r.scenes == []
+    with pytest.raises(BadInput, match=match) as e:
+        list(reader.scenes(f))
+    assert str(e.value).startswith(str(f))
+    _write(tmp_path / "ok.txt", rows)
+    assert len(list(reader.scenes(tmp_path / "ok.txt"))) == 11
+
+
+def test_frame_step_is_the_most_common_difference(tmp_path):
+    # frames step by 10, with a gap of 30 (3 steps): still a 10-frame grid
+    rows = [(f, 1, 0.1 * f, 0.0) for f in list(range(0, 200, 10)) + list(range(230, 400, 10))]
+    log = file_log(_write(tmp_path / "g.txt", rows), {})
+    assert log.meta["frame_step"] == 10 and log.n_steps == 40 and log.valid.sum() == len(rows)
+
+
+def test_duplicate_names_the_file_line(tmp_path):
+    f = tmp_path / "d.txt"
+    f.write_text("0 1 1.0 2.0\n\n10 1 1.0 2.0\n0 1 1.5 2.0\n")
+    with pytest.raises(BadInput, match=r"line 4: second row for pedestrian 1 in frame 0"):
+        list(reader.scenes(f))
+
+
+def test_real_file_with_one_off_grid_frame(tmp_path):
+    from conftest import real_data
+
+    src = real_data("eth_ucy") / "eth" / "test" / "biwi_eth.txt"
+    text = src.read_text()
+    n = len(text.splitlines())
+    f = tmp_path / "x.txt"
+    f.write_text(text + "785\t9998.0\t1.0\t1.0\n")
+    with pytest.raises(BadInput, match=rf"line {n + 1}: frame 785 is off the file's grid"):
+        list(reader.scenes(f))

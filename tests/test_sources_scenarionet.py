@@ -102,7 +102,7 @@ def test_synthetic_scenario_and_protocol_window(tmp_path):
     (s,) = list(reader.scenes(f))
     assert (s.n_past, s.n_future) == (21, 60)  # nuScenes: 2 s + 6 s at 10 Hz
     assert s.track_ids[s.focal] == "ego" and s.agent_types == ("vehicle", "vehicle", "pedestrian")
-    np.testing.assert_array_equal(s.velocity[1, 0], [20.0, 0.0])  # the dataset's own velocity
+    np.testing.assert_allclose(s.velocity[1, 1:], np.tile([20.0, 0.0], (80, 1)), rtol=1e-6)
     (lane,) = s.lanes
     assert (lane.predecessors, lane.successors, lane.left_neighbor) == (("l0",), ("l2",), "l3")
     f = _dump(tmp_path / "sd_b.pkl", _scenario(T=91, dataset="waymo", cti=10))
@@ -117,7 +117,8 @@ def test_bad_contents(tmp_path):
     with pytest.raises(BadInput, match="t.pkl: track car1: unknown object type 'SPACESHIP'"):
         list(reader.scenes(f))
     f = _dump(tmp_path / "n.pkl", _scenario(nan_at=("ped", 7)))
-    with pytest.raises(BadInput, match=r"n.pkl: track ped: step 7: non-finite state"):
+    with pytest.raises(BadInput, match=r"n.pkl: track ped: step 7: position is not finite "
+                                       r"\(\[nan, 2.0\]\)"):
         list(reader.scenes(f))
     (tmp_path / "e.pkl").write_bytes(b"")
     with pytest.raises(BadInput, match="e.pkl: empty file"):
@@ -173,3 +174,139 @@ def test_real_scenes(tmp_path):
     write_scenes(scenes, tmp_path / "ds")
     assert [x.fingerprint() for x in load_scenes(tmp_path / "ds")] == \
         [x.fingerprint() for x in scenes]
+
+
+# ------------------------------------------------------------ review fixes (readers)
+@pytest.mark.parametrize("protocol", [2, 3, 4, 5])
+def test_numpy_pickles_of_every_protocol_load(tmp_path, protocol):
+    """Protocol 5 pickles arrays as numpy._core.numeric._frombuffer, protocol 2 bytes as
+    _codecs.encode(str, 'latin1'): both were refused as disallowed classes."""
+    obj = {"a": np.arange(6.0).reshape(2, 3), "fo": np.asfortranarray(np.ones((2, 3))),
+           "i": np.arange(4, dtype=np.int32), "n": np.float32(2.5), "s": {1, 2},
+           "f": frozenset({3}), "b": b"\xff\x00", "o": np.array([{"x": 1}], dtype=object)}
+    back = safe_load(pickle.dumps(obj, protocol=protocol))
+    for k in ("a", "fo", "i"):
+        assert back[k].dtype == obj[k].dtype
+        np.testing.assert_array_equal(back[k], obj[k])
+    assert back["n"] == np.float32(2.5) and back["s"] == {1, 2} and back["f"] == frozenset({3})
+    assert back["b"] == b"\xff\x00" and back["o"][0] == {"x": 1}
+    (tmp_path / "a").mkdir()
+    (tmp_path / "b").mkdir()
+    f = tmp_path / "a" / "sd.pkl"
+    f.write_bytes(pickle.dumps(_scenario(), protocol=protocol))
+    (s,) = list(reader.scenes(f))
+    (want,) = list(reader.scenes(_dump(tmp_path / "b" / "sd.pkl", _scenario())))
+    assert s.fingerprint() == want.fingerprint()
+
+
+@pytest.mark.parametrize("protocol", [0, 2, 4, 5])
+def test_command_pickle_refused_in_every_protocol(tmp_path, protocol):
+    marker = tmp_path / "PWNED"
+    d = _scenario()
+    d["metadata"]["payload"] = Evil(marker)
+    f = tmp_path / "evil.pkl"
+    f.write_bytes(pickle.dumps(d, protocol=protocol))
+    with pytest.raises(BadInput, match=r"disallowed class (posix|os|nt)\.system"):
+        list(reader.scenes(f))
+    assert not marker.exists()
+
+
+@pytest.mark.parametrize("payload, match", [
+    (b"c_codecs\nencode\n(S'abc'\nS'utf-16'\ntR.", r"only allowed as \(str, 'latin1'\)"),
+    (b"c_codecs\nencode\n(I5\nS'latin1'\ntR.", r"only allowed as \(str, 'latin1'\)"),
+    (b"c_codecs\ndecode\n(S'abc'\nS'latin1'\ntR.", r"disallowed class _codecs\.decode"),
+    (b"cnumpy._core.numeric\nfrombuffer\n(S'abc'\ntR.", r"disallowed class numpy"),
+    (b"cnumpy._core.numeric\n_frombuffer\n(S'abc'\nI1\n(I3\ntS'C'\ntR.", r"not allowed"),
+])
+def test_new_allowed_globals_are_narrow(payload, match):
+    with pytest.raises(pickle.UnpicklingError, match=match):
+        safe_load(payload)
+
+
+@pytest.mark.parametrize("edit, match", [
+    (lambda d: d["tracks"]["ego"]["state"].update(heading=np.array(["x"] * 100)),
+     r"track ego: heading is not numeric"),
+    (lambda d: d["tracks"]["car1"]["state"].update(velocity=np.array([["x", "y"]] * 100)),
+     r"track car1: velocity is not numeric"),
+    (lambda d: d.update(length="long"), r"length is not an integer: 'long'"),
+    (lambda d: d["metadata"].update(current_time_index="x"),
+     r"metadata current_time_index is not an integer: 'x'"),
+    (lambda d: d["metadata"].update(current_time_index=100),
+     r"metadata current_time_index 100 is outside 0..99"),
+    (lambda d: d["metadata"].update(sample_rate="fast"),
+     r"metadata sample_rate is not a positive number of seconds: 'fast'"),
+    (lambda d: d["metadata"].update(tracks_to_predict=5),
+     r"metadata tracks_to_predict is a int \(5\), not a dict or list"),
+    (lambda d: d["metadata"].update(objects_of_interest=5),
+     r"metadata objects_of_interest is a int \(5\), not a dict or list"),
+    (lambda d: d["tracks"]["ego"]["state"]["heading"].__setitem__(5, np.inf),
+     r"track ego: step 5: heading is not finite \(inf\)"),
+    (lambda d: d["tracks"]["car1"]["state"]["velocity"].__setitem__((3, 0), np.nan),
+     r"track car1: step 3: velocity is not finite \(\[nan, 0.0\]\)"),
+])
+def test_bad_values_are_bad_input_naming_the_key(tmp_path, edit, match):
+    """These escaped as raw ValueError / TypeError (a run with skip_bad stopped), or (inf
+    heading, NaN velocity) were reported as a position problem."""
+    d = _scenario()
+    edit(d)
+    f = _dump(tmp_path / "bad.pkl", d)
+    with pytest.raises(BadInput, match=match) as e:
+        list(reader.scenes(f))
+    assert str(e.value).startswith(str(f))
+    # convert(skip_bad=True) counts it and converts the good file beside it
+    from nlcap.sources import convert
+
+    _dump(tmp_path / "good.pkl", _scenario())
+    rep = convert(reader, tmp_path, tmp_path / "out", skip_bad=True)
+    assert (rep.read, rep.converted, len(rep.skipped), rep.skipped[0]["kind"]) == (2, 1, 1, "bad")
+
+
+def test_non_finite_value_at_an_invalid_step_is_ignored(tmp_path):
+    d = _scenario()
+    st = d["tracks"]["car1"]["state"]
+    st["valid"][4] = 0
+    st["heading"][4] = np.inf
+    st["velocity"][4] = np.nan
+    (s,) = list(reader.scenes(_dump(tmp_path / "ok.pkl", d)))
+    assert not s.valid[1, 4]
+
+
+def test_stored_velocity_is_not_used(tmp_path):
+    """ScenarioNet's velocity is a forward difference (nuScenes): at t = 0 it holds the next,
+    future position. The scene's velocity is the causal one from the positions."""
+    d = _scenario()
+    st = d["tracks"]["ego"]["state"]
+    t = np.arange(100, dtype=np.float64)
+    st["position"][:, 0] = 0.5 * t ** 2 * 0.01  # accelerating
+    fwd = np.zeros((100, 2))
+    fwd[:-1] = np.diff(st["position"][:, :2], axis=0) / 0.1
+    st["velocity"] = fwd
+    (s,) = list(reader.scenes(_dump(tmp_path / "v.pkl", d)))
+    t0 = s.n_past - 1
+    back = (st["position"][t0, :2] - st["position"][t0 - 1, :2]) / 0.1
+    np.testing.assert_allclose(s.velocity[s.focal, t0], back, rtol=1e-5)
+    assert not np.allclose(s.velocity[s.focal, t0], fwd[t0], rtol=1e-3)
+
+
+def test_real_pickle_redumped_with_protocols_2_and_5(tmp_path):
+    from conftest import real_data
+
+    src = real_data("scenarionet") / "nuscenes_0" / "sd_nuscenes_v1.0-mini_scene-0061.pkl"
+    raw = load_pickle(src)
+    (want,) = list(reader.scenes(src))
+    for protocol in (2, 5):
+        f = tmp_path / f"p{protocol}" / src.name
+        f.parent.mkdir()
+        f.write_bytes(pickle.dumps(raw, protocol=protocol))
+        (got,) = list(reader.scenes(f))
+        assert got.fingerprint() == want.fingerprint()
+
+
+def test_real_velocity_is_causal():
+    from conftest import real_data
+
+    for s in reader.scenes(real_data("scenarionet")):
+        t0 = s.n_past - 1
+        m = s.valid[:, t0] & s.valid[:, t0 - 1]
+        back = (s.positions[m, t0].astype(np.float64) - s.positions[m, t0 - 1]) / s.dt
+        np.testing.assert_allclose(s.velocity[m, t0], back, atol=2e-3)

@@ -14,15 +14,19 @@ the first 20 are observed, the last 30 are the future. The AGENT track is the fo
   ``map=PATH`` (``--map`` on the command line: an Argoverse ``*_vector_map.xml`` file, or a
   folder of them, one per city, ``PIT`` / ``MIA`` in the name) each scene gets the lane
   centerlines that pass within ``map_radius`` metres (default 80) of the focal agent
-  at t = 0: never chosen by the future path. ``turn_direction`` LEFT / RIGHT map to left /
+  at its own t = 0 (each window's, with ``--past`` / ``--stride``): never chosen by the
+  future path. ``turn_direction`` LEFT / RIGHT map to left /
   right, NONE to straight inside an intersection and none elsewhere. Without a map the
   scenes have no lanes, and the summary says so.
+* Bad input is reported with the file's own line numbers (blank lines, which pyarrow skips,
+  are counted); a file that is not UTF-8 text is bad input naming the line.
 """
 
 from __future__ import annotations
 
 import csv
 import functools
+import io
 import xml.etree.ElementTree as ET
 from pathlib import Path
 from typing import Any
@@ -41,16 +45,29 @@ DT = 0.1
 CITIES = ("PIT", "MIA")
 
 
+def _line_count(data: bytes) -> int:
+    """Line breaks in ``data`` (``\n``, ``\r\n`` or ``\r``, as pyarrow reads them)."""
+    return data.count(b"\n") + data.count(b"\r") - data.count(b"\r\n")
+
+
 def _locate_csv_problem(path: Path) -> tuple[int, str]:
     """Line number (1-based) and description of the first row pyarrow refused."""
-    with open(path, newline="") as f:
-        rows = csv.reader(f)
-        header = next(rows, None)
+    data = path.read_bytes()
+    try:
+        text = data.decode("utf-8")
+    except UnicodeDecodeError as e:
+        return _line_count(data[:e.start]) + 1, f"not UTF-8 text (byte 0x{data[e.start]:02x})"
+    rows = csv.reader(io.StringIO(text, newline=""))
+    try:
+        header = next((r for r in rows if r), None)  # pyarrow skips empty lines
         if header is None:
             return 1, "empty file"
         n = len(header)
         idx = {c: k for k, c in enumerate(header)}
-        for line, row in enumerate(rows, start=2):
+        for row in rows:
+            if not row:
+                continue
+            line = rows.line_num
             if len(row) != n:
                 return line, f"expected {n} columns, got {len(row)}"
             for c in ("TIMESTAMP", "X", "Y"):
@@ -59,7 +76,21 @@ def _locate_csv_problem(path: Path) -> tuple[int, str]:
                         float(row[idx[c]])
                     except ValueError:
                         return line, f"{c} is not a number: {row[idx[c]]!r}"
+    except csv.Error as e:
+        return rows.line_num, f"unreadable CSV ({e})"
     return 0, ""
+
+
+def _line(path: Path, row: int) -> str:
+    """``line N``: the file line of data row ``row`` (0-based, as pyarrow numbers rows,
+    after skipping empty lines)."""
+    k = -1  # non-empty lines seen, the header being the first
+    for n, text in enumerate(path.read_bytes().splitlines(), start=1):
+        if text:
+            k += 1
+            if k == row + 1:
+                return f"line {n}"
+    return f"row {row + 1}"
 
 
 def _read_table(path: Path):
@@ -84,7 +115,7 @@ def _column(tb, name: str, path: Path) -> np.ndarray:
     col = tb.column(name)
     if col.null_count:
         k = int(np.argmax(col.is_null().to_numpy(zero_copy_only=False)))
-        raise BadInput(path, f"{name} is empty or NaN", f"line {k + 2}")
+        raise BadInput(path, f"{name} is empty or NaN", _line(path, k))
     return col.to_numpy(zero_copy_only=False)
 
 
@@ -114,16 +145,16 @@ def sequence_log(path: Path, options: dict[str, Any]) -> Log:
     city = str(_column(tb, "CITY_NAME", path)[0])
     if not np.isfinite(ts).all():
         k = int(np.argmax(~np.isfinite(ts)))
-        raise BadInput(path, f"TIMESTAMP is not finite ({ts[k]})", f"line {k + 2}")
+        raise BadInput(path, f"TIMESTAMP is not finite ({ts[k]})", _line(path, k))
     fin = np.isfinite(xy).all(axis=1)
     if not fin.all():
         k = int(np.argmax(~fin))
-        raise BadInput(path, f"X/Y not finite ({xy[k].tolist()})", f"line {k + 2}")
+        raise BadInput(path, f"X/Y not finite ({xy[k].tolist()})", _line(path, k))
     for k, name in enumerate(kinds):
         if name not in OBJECT_TYPES:
             row = int(np.argmax(kind_inv == k))
             raise BadInput(path, f"unknown OBJECT_TYPE {name!r} (expected AV, AGENT or "
-                                 "OTHERS)", f"line {row + 2}")
+                                 "OTHERS)", _line(path, row))
     times, t_inv = np.unique(ts, return_inverse=True)
     inv = tid_codes
     A = len(ids)
@@ -134,8 +165,8 @@ def sequence_log(path: Path, options: dict[str, Any]) -> Log:
     if len(ukey) < len(key):
         dup_rows = np.setdiff1d(np.arange(len(key)), kfirst)
         r = int(dup_rows.min())
-        raise BadInput(path, f"second row for track {ids[inv[r]]} at TIMESTAMP {ts[r]!r}",
-                       f"line {r + 2}")
+        raise BadInput(path, f"second row for track {ids[inv[r]]} at TIMESTAMP "
+                             f"{float(ts[r])!r}", _line(path, r))
     rank = np.array([_ORDER[str(k)] for k in kinds])[kind_inv]
     track_rank = np.full(A, 9)
     np.minimum.at(track_rank, inv, rank)
@@ -143,7 +174,7 @@ def sequence_log(path: Path, options: dict[str, Any]) -> Log:
     if mixed.any():
         r = int(np.argmax(mixed))
         raise BadInput(path, f"track {ids[inv[r]]} changes OBJECT_TYPE to {kinds[kind_inv[r]]}",
-                       f"line {r + 2}")
+                       _line(path, r))
     n_agent = int((track_rank == 0).sum())
     if n_agent != 1:
         raise BadInput(path, f"{n_agent} AGENT tracks (expected exactly 1)")
@@ -156,12 +187,13 @@ def sequence_log(path: Path, options: dict[str, Any]) -> Log:
     valid[slot[inv], t_inv] = True
     kind_names = ("AGENT", "AV", "OTHERS")
     types = [OBJECT_TYPES[kind_names[r]] for r in track_rank[order]]
-    lanes: tuple[Lane, ...] = ()
+    lanes_at = None
     if options.get("map"):
-        t0 = min(N_PAST, T) - 1
-        if valid[0, t0]:
-            lanes = lanes_near(options["map"], city, pos[0, t0],
-                               float(options.get("map_radius", 80.0)))
+        map_path, radius = str(options["map"]), float(options.get("map_radius", 80.0))
+
+        def lanes_at(step: int, focal: int) -> tuple[Lane, ...]:
+            # each window's own t = 0: never a later (future) position
+            return lanes_near(map_path, city, pos[focal, step], radius)
     meta = {"city": city, "file": path.name, "av_track_id": None}
     av = np.flatnonzero(track_rank[order] == 1)
     if len(av):
@@ -169,7 +201,7 @@ def sequence_log(path: Path, options: dict[str, Any]) -> Log:
     return Log(
         scenario_id=path.stem, source="argoverse1", dt=DT, n_past=N_PAST,
         track_ids=[str(ids[k]) for k in order], agent_types=types, positions=pos,
-        valid=valid, candidates=[0], lanes=lanes, meta=meta, time_s=times - times[0],
+        valid=valid, candidates=[0], lanes_at=lanes_at, meta=meta, time_s=times - times[0],
     )
 
 

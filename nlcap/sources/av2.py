@@ -11,10 +11,18 @@ Agent types: vehicle, bus, pedestrian, cyclist as such; motorcyclist -> motorcyc
 static, background, construction, riderless_bicycle and unknown -> unknown. Any other value
 is bad input.
 
-Lanes come from the static map JSON beside the parquet (``lane_segments``: centerline,
-is_intersection, predecessors, successors, left / right neighbour ids). AV2 gives no turn
-direction: it is computed from the geometry of intersection lanes (``none`` elsewhere). A
-scenario without its map JSON gets no lanes, and the summary counts it.
+Numeric columns are cast to float64 / int64 (a value that does not cast, e.g. a string
+column holding "abc" or a timestep of 3.5, is bad input naming the column and row).
+
+Lanes come from the scenario's own static map JSON beside the parquet,
+``log_map_archive_<scenario_id>.json`` (``lane_segments``: centerline, is_intersection,
+predecessors, successors, left / right neighbour ids). AV2 gives no turn direction: it is
+computed from the geometry of intersection lanes (``none`` elsewhere). Lane segments with
+fewer than 2 centerline points are left out and counted in ``meta["lanes_too_short"]``. A
+scenario with no map JSON beside it gets no lanes, and the summary counts it; a scenario
+whose own map is missing while other ``log_map_archive_*.json`` files are beside it is bad
+input (in the AV2 layout every map belongs to the scenario of the same id: another one's
+map would give wrong lanes).
 """
 
 from __future__ import annotations
@@ -50,6 +58,38 @@ def _arr(tb, name: str, path: Path) -> np.ndarray:
     return col.to_numpy(zero_copy_only=False)
 
 
+def _num(tb, name: str, path: Path, integer: bool = False) -> np.ndarray:
+    """Column ``name`` as float64 (``integer``: int64), cast by pyarrow (safe casts only: a
+    string that is no number, or 3.5 for an integer, is :class:`BadInput` naming the row)."""
+    import pyarrow as pa
+    import pyarrow.compute as pc
+
+    col = tb.column(name)
+    if col.null_count:
+        _arr(tb, name, path)
+    typ = pa.int64() if integer else pa.float64()
+    if col.type != typ:
+        what = "an integer" if integer else "a number"
+        try:
+            col = pc.cast(col, typ)
+        except pa.ArrowInvalid:
+            arr = col.combine_chunks()
+            lo, hi = 0, len(arr)  # the prefix arr[:lo] casts, arr[:hi] does not
+            while hi - lo > 1:
+                mid = (lo + hi) // 2
+                try:
+                    pc.cast(arr.slice(0, mid), typ)
+                    lo = mid
+                except pa.ArrowInvalid:
+                    hi = mid
+            k = hi - 1
+            raise BadInput(path, f"{name} is not {what}: {arr[k].as_py()!r}",
+                           f"row {k}") from None
+        except (pa.ArrowNotImplementedError, pa.ArrowTypeError):
+            raise BadInput(path, f"{name} has type {col.type}, not {what}") from None
+    return col.to_numpy()
+
+
 def _codes(tb, name: str, path: Path) -> tuple[np.ndarray, list[str]]:
     col = tb.column(name)
     if col.null_count:
@@ -59,7 +99,9 @@ def _codes(tb, name: str, path: Path) -> tuple[np.ndarray, list[str]]:
             [str(x) for x in enc.dictionary.to_pylist()])
 
 
-def map_lanes(path: Path) -> tuple[Lane, ...]:
+def map_lanes(path: Path) -> tuple[tuple[Lane, ...], int]:
+    """The lanes of a map JSON, and the number of lane segments left out for having fewer
+    than 2 centerline points."""
     try:
         doc = json.loads(path.read_text())
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
@@ -68,16 +110,27 @@ def map_lanes(path: Path) -> tuple[Lane, ...]:
     if not isinstance(segs, dict):
         raise BadInput(path, "no lane_segments object in the map JSON")
     lanes = []
+    short = 0
     for key, seg in segs.items():
         where = f"lane segment {key}"
         try:
             pts = np.array([[p["x"], p["y"]] for p in seg["centerline"]], np.float64)
         except (KeyError, TypeError) as e:
             raise BadInput(path, f"centerline without x/y ({e})", where) from None
+        except ValueError as e:
+            raise BadInput(path, f"centerline x/y is not a number ({e})", where) from None
         if len(pts) < 2:
+            short += 1
             continue
         if not np.isfinite(pts).all():
             raise BadInput(path, "non-finite centerline point", where)
+        links = {}
+        for k in ("predecessors", "successors"):
+            v = seg.get(k)
+            if v is not None and not isinstance(v, list):
+                raise BadInput(path, f"{k} is a {type(v).__name__} ({v!r}), not a list of "
+                                     "lane ids", where)
+            links[k] = tuple(str(x) for x in v or ())
         inter = bool(seg.get("is_intersection", False))
 
         def nb(v: Any) -> str | None:
@@ -86,20 +139,26 @@ def map_lanes(path: Path) -> tuple[Lane, ...]:
         lanes.append(Lane(
             id=str(seg.get("id", key)), centerline=pts.astype(np.float32), is_intersection=inter,
             turn_direction=turn_from_centerline(pts) if inter else "none",
-            predecessors=tuple(str(x) for x in seg.get("predecessors") or ()),
-            successors=tuple(str(x) for x in seg.get("successors") or ()),
+            predecessors=links["predecessors"], successors=links["successors"],
             left_neighbor=nb(seg.get("left_neighbor_id")),
             right_neighbor=nb(seg.get("right_neighbor_id")),
         ))
-    return tuple(lanes)
+    return tuple(lanes), short
 
 
 def find_map(parquet: Path, scenario_id: str) -> Path | None:
+    """The scenario's own ``log_map_archive_<id>.json`` beside the parquet; ``None`` when
+    the folder holds no map JSON at all; :class:`BadInput` when it holds only other
+    scenarios' maps (never use another scenario's map)."""
     exact = parquet.parent / f"log_map_archive_{scenario_id}.json"
     if exact.is_file():
         return exact
-    maps = sorted(parquet.parent.glob("log_map_archive_*.json"))
-    return maps[0] if len(maps) == 1 else None
+    maps = sorted(p.name for p in parquet.parent.glob("log_map_archive_*.json"))
+    if maps:
+        listed = ", ".join(maps[:3]) + (f" and {len(maps) - 3} more" if len(maps) > 3 else "")
+        raise BadInput(parquet, f"scenario {scenario_id} has no map {exact.name} beside it; "
+                                f"the folder has only other scenarios' maps: {listed}")
+    return None
 
 
 def scenario_log(path: Path, notes: list[str]) -> Log:
@@ -123,15 +182,15 @@ def scenario_log(path: Path, notes: list[str]) -> Log:
         if name not in OBJECT_TYPES:
             r = int(np.argmax(tinv == k))
             raise BadInput(path, f"unknown object_type {name!r}", f"row {r}")
-    step = _arr(tb, "timestep", path).astype(np.int64)
-    cat = _arr(tb, "object_category", path).astype(np.int64)
-    xy = np.stack([_arr(tb, "position_x", path), _arr(tb, "position_y", path)], 1)
-    hd = _arr(tb, "heading", path).astype(np.float64)
-    vel = np.stack([_arr(tb, "velocity_x", path), _arr(tb, "velocity_y", path)], 1)
+    step = _num(tb, "timestep", path, integer=True)
+    cat = _num(tb, "object_category", path, integer=True)
+    xy = np.stack([_num(tb, "position_x", path), _num(tb, "position_y", path)], 1)
+    hd = _num(tb, "heading", path)
+    vel = np.stack([_num(tb, "velocity_x", path), _num(tb, "velocity_y", path)], 1)
     for name, a in (("position", xy), ("heading", hd), ("velocity", vel)):
         check_finite(str(path), a, lambda k: f"row {k}", name)
     if "num_timestamps" in tb.column_names:
-        T = int(_arr(tb, "num_timestamps", path)[0])
+        T = int(_num(tb, "num_timestamps", path, integer=True)[0])
     else:
         T = int(step.max()) + 1
     bad = (step < 0) | (step >= T)
@@ -167,15 +226,18 @@ def scenario_log(path: Path, notes: list[str]) -> Log:
     focal = ids.index(focal_id)
     cands = [focal] + [int(k) for k in np.flatnonzero(track_cat == 2) if k != focal]
     mp = find_map(path, sid)
+    short = 0
     if mp is None:
         lanes: tuple[Lane, ...] = ()
         notes.append(NO_MAP)
     else:
-        lanes = map_lanes(mp)
+        lanes, short = map_lanes(mp)
     city = str(_arr(tb, "city", path)[0]) if "city" in tb.column_names else None
     meta = {"city": city, "file": path.name, "focal_track_id": focal_id,
             "scored_track_ids": [ids[k] for k in np.flatnonzero(track_cat == 2)],
             "map_file": mp.name if mp else None}
+    if short:
+        meta["lanes_too_short"] = short
     return Log(
         scenario_id=sid, source="argoverse2", dt=DT, n_past=N_PAST, track_ids=ids,
         agent_types=[OBJECT_TYPES[tnames[t]] for t in track_type], positions=pos,

@@ -86,6 +86,10 @@ class Log:
     priority order (the first one valid at t = 0 becomes the focal agent); with
     ``complete_candidates`` every agent valid at all steps of a window is a candidate
     (ETH/UCY). ``step_labels [T]``: names of the steps in window ids (e.g. frame numbers).
+    ``lanes_at(step, focal)``: where set, each window's lanes are chosen by it, called with
+    the log step of the window's t = 0 and the log index of its focal agent (e.g. the lanes
+    near that agent at that step, never chosen by the future path); otherwise every window
+    gets ``lanes``.
     """
 
     scenario_id: str
@@ -107,6 +111,7 @@ class Log:
     default_stride: int | None = None
     time_s: np.ndarray | None = None
     step_labels: Sequence[Any] | None = None
+    lanes_at: Callable[[int, int], tuple[Lane, ...]] | None = None
 
     @property
     def n_steps(self) -> int:
@@ -259,7 +264,7 @@ def make_scenes(log: Log, window: Window = Window()) -> tuple[list[Scene], list[
             velocity=np.asarray(vel, np.float32),
             valid=val,
             focal=new_index[cands[0]],
-            lanes=log.lanes,
+            lanes=log.lanes if log.lanes_at is None else tuple(log.lanes_at(s + t0, cands[0])),
             meta=meta,
         ))
     return scenes, skips

@@ -7,13 +7,17 @@ others. Point the reader at a split folder, a train / val / test folder or a sin
 each scene's ``meta`` names its ``split`` folder and ``scene``.
 
 Windows: every start step (stride 1) of 20 consecutive time steps, time steps being
-``(frame - first frame) / frame step`` with the frame step the file's common divisor of
-frame differences, so a gap in the annotation is a gap in time (never two distant frames
-glued together). A window becomes a scene when at least ``min_complete`` pedestrians
-(default 1) are observed at all 20 steps; those pedestrians are the focal candidates (the
-first one is ``focal``; ``meta["focal_candidates"]`` lists all, for per-agent evaluation);
-the others present in the window are context with their valid masks. Social-GAN's loader
-additionally requires more than one complete pedestrian (``min_complete=2``).
+``(frame - first frame) / frame step`` with the frame step the file's most common
+difference between consecutive frames (10 in every file of the standard sets), so a gap in
+the annotation is a gap in time (never two distant frames glued together). A frame off
+that grid (e.g. 785 among 780, 790, ...) is bad input naming its line, and so is a frame
+so far from the others that the file would span more than ``10 * frames + 1000`` steps
+(a typo such as frame 1000000). A window becomes a scene when at least ``min_complete``
+pedestrians (default 1) are observed at all 20 steps; those pedestrians are the focal
+candidates (the first one is ``focal``; ``meta["focal_candidates"]`` lists all, for
+per-agent evaluation); the others present in the window are context with their valid
+masks. Social-GAN's loader additionally requires more than one complete pedestrian
+(``min_complete=2``).
 Heading and velocity are computed causally from positions (no dataset velocity exists).
 
 Each file's frame and pedestrian counts travel in ``meta`` (``file_frames``,
@@ -22,8 +26,6 @@ Each file's frame and pedestrian counts travel in ``meta`` (``file_frames``,
 
 from __future__ import annotations
 
-from math import gcd
-from functools import reduce
 from pathlib import Path
 from typing import Any
 
@@ -56,6 +58,19 @@ def _locate(path: Path) -> tuple[int, str]:
             if vals[0] != int(vals[0]) or vals[1] != int(vals[1]):
                 return line, f"frame and ped_id must be integers, got {parts[0]} {parts[1]}"
     return 0, ""
+
+
+def _line_of_row(path: Path, row: int) -> int:
+    """1-based file line of data row ``row`` (0-based; blank lines skipped, as loadtxt
+    does)."""
+    k = -1
+    with open(path, errors="replace") as f:
+        for line, text in enumerate(f, start=1):
+            if text.split("#", 1)[0].strip():
+                k += 1
+                if k == row:
+                    return line
+    return row + 1
 
 
 def read_rows(path: Path) -> np.ndarray:
@@ -94,17 +109,34 @@ def file_log(path: Path, options: dict[str, Any], item: str | None = None) -> Lo
     peds = a[:, 1].astype(np.int64)
     uf = np.unique(frames)
     diffs = np.diff(uf)
-    step = int(reduce(gcd, diffs.tolist(), 0)) if len(diffs) else 1
-    step = step or 1
+    step = 1
+    if len(diffs):
+        d, n = np.unique(diffs, return_counts=True)
+        step = int(d[np.argmax(n)])  # the most common step (the smallest among ties)
+        phase, n = np.unique(uf % step, return_counts=True)
+        off = frames % step != phase[np.argmax(n)]
+        if off.any():
+            r = int(np.argmax(off))
+            raise BadInput(path, f"frame {frames[r]} is off the file's grid of frames "
+                                 f"{int(phase[np.argmax(n)])} + k * {step}",
+                           f"line {_line_of_row(path, r)}")
+    T = int((uf[-1] - uf[0]) // step) + 1
+    if T > 10 * len(uf) + 1000:
+        g = int(np.argmax(diffs))  # the largest gap: the outlier is on its smaller side
+        f = int(uf[g + 1] if g + 1 >= len(uf) - (g + 1) else uf[g])
+        r = int(np.argmax(frames == f))
+        raise BadInput(path, f"frame {f} is {int(diffs[g])} frames from the nearest other "
+                             f"frame: the file would span {T} steps of {step} frames for "
+                             f"{len(uf)} distinct frames (a typo?)",
+                       f"line {_line_of_row(path, r)}")
     t = (frames - uf[0]) // step
-    T = int(t.max()) + 1
     ids, inv = np.unique(peds, return_inverse=True)
     key = inv.astype(np.int64) * T + t
     uk, first = np.unique(key, return_index=True)
     if len(uk) < len(key):
         r = int(np.setdiff1d(np.arange(len(key)), first).min())
         raise BadInput(path, f"second row for pedestrian {peds[r]} in frame {frames[r]}",
-                       f"row {r + 1}")
+                       f"line {_line_of_row(path, r)}")
     pos = np.zeros((len(ids), T, 2))
     valid = np.zeros((len(ids), T), bool)
     pos[inv, t] = a[:, 2:4]

@@ -3,17 +3,23 @@ convert to it).
 
 **Safety.** A pickle can run arbitrary code when loaded. These files are read with a
 restricted unpickler that resolves only the globals needed to rebuild numpy arrays
-(``numpy.core.multiarray._reconstruct``, ``numpy.ndarray``, ``numpy.dtype``, numpy scalars)
-and a few builtin container types; any other global (``os.system``, ``builtins.eval``,
-``subprocess.Popen``, a class of any package) is refused before it is called, so a pickle
-whose ``__reduce__`` would run a command fails with "disallowed class" and nothing runs.
+(``numpy.core.multiarray._reconstruct``, ``numpy.ndarray``, ``numpy.dtype``, numpy scalars;
+``numpy.core.numeric._frombuffer`` for pickle protocol 5; for protocol 2, ``_codecs.encode``
+through a wrapper that only turns a ``str`` into ``latin1`` bytes) and a few builtin
+container types; any other global (``os.system``, ``builtins.eval``, ``subprocess.Popen``, a
+class of any package) is refused before it is called, so a pickle whose ``__reduce__`` would
+run a command fails with "disallowed class" and nothing runs. Protocols 2 to 5 load.
 
 A scenario dict has ``id``, ``length``, ``metadata`` (``dataset``, ``sdc_id``,
 ``sample_rate``, optionally ``current_time_index``, ``tracks_to_predict``,
 ``objects_of_interest``), ``tracks`` (id -> ``type``, ``state`` with ``position [T, 2|3]``,
 ``heading [T]``, ``velocity [T, 2]``, ``valid [T]``) and ``map_features`` (id -> ``type``,
 ``polyline``, and for lanes optionally ``entry_lanes``, ``exit_lanes``, ``left_neighbor``,
-``right_neighbor``). The dataset's own heading and velocity are used.
+``right_neighbor``). The dataset's own heading is used. Its velocity is checked (shape,
+finite where valid) but not used: the converters store a forward difference (in the
+nuScenes pickles ``velocity[t] == (position[t + 1] - position[t]) / dt`` exactly), which
+holds the first future position at t = 0; the velocity is computed causally from the
+positions instead, per window, as for Argoverse 1 and ETH/UCY.
 
 Windows: where the metadata has ``current_time_index`` (converted Waymo logs) the observed
 part ends there and the rest is the future; otherwise the source dataset's protocol
@@ -47,6 +53,7 @@ _NUMPY_GLOBALS = {
     ("numpy.core.multiarray", "scalar"), ("numpy._core.multiarray", "scalar"),
     ("numpy", "ndarray"), ("numpy", "dtype"),
 }
+_FROMBUFFER = {("numpy._core.numeric", "_frombuffer"), ("numpy.core.numeric", "_frombuffer")}
 _BUILTINS = {"set", "frozenset", "complex", "bytearray", "slice", "range"}
 
 OBJECT_TYPES = {
@@ -64,6 +71,27 @@ class DisallowedPickle(pickle.UnpicklingError):
     pass
 
 
+def _frombuffer(buf: Any, dtype: Any, shape: Any, order: Any, *rest: Any) -> np.ndarray:
+    """numpy's protocol-5 array constructor, on in-band buffers and non-object dtypes only."""
+    try:
+        from numpy._core.numeric import _frombuffer as fb
+    except ImportError:  # numpy < 2
+        from numpy.core.numeric import _frombuffer as fb  # type: ignore[no-redef]
+    if not isinstance(buf, (bytes, bytearray, memoryview, pickle.PickleBuffer)) \
+            or not isinstance(dtype, np.dtype) or dtype.hasobject:
+        raise DisallowedPickle(f"_frombuffer with a {type(buf).__name__} buffer and dtype "
+                               f"{dtype!r} is not allowed")
+    return fb(buf, dtype, shape, order, *rest)
+
+
+def _latin1_encode(obj: Any, encoding: Any = "utf-8", *rest: Any) -> bytes:
+    """``_codecs.encode`` as protocol 2 uses it for bytes: ``(str, "latin1")`` only."""
+    if type(obj) is not str or encoding not in ("latin1", "latin-1") or rest:
+        raise DisallowedPickle(f"_codecs.encode is only allowed as (str, 'latin1'), got "
+                               f"({type(obj).__name__}, {encoding!r})")
+    return obj.encode("latin1")
+
+
 class RestrictedUnpickler(pickle.Unpickler):
     """Resolves numpy array reconstruction and builtin containers only."""
 
@@ -76,7 +104,12 @@ class RestrictedUnpickler(pickle.Unpickler):
             if name == "scalar":
                 return ma.scalar
             return getattr(np, name)
-        if module == "builtins" and name in _BUILTINS:
+        if (module, name) in _FROMBUFFER:
+            return _frombuffer
+        if (module, name) == ("_codecs", "encode"):
+            return _latin1_encode
+        # protocols 0-2 name the builtins module __builtin__ (Python 2's name)
+        if module in ("builtins", "__builtin__") and name in _BUILTINS:
             import builtins
 
             return getattr(builtins, name)
@@ -118,6 +151,32 @@ def _ids(v: Any) -> list[str]:
     return out
 
 
+def _integer(path: Path, v: Any, key: str) -> int:
+    """``v`` as an int (an integral float or numpy number too), or :class:`BadInput`."""
+    try:
+        f = float(v)
+        if not f.is_integer():
+            raise ValueError
+        return int(f)
+    except (TypeError, ValueError, OverflowError):
+        raise BadInput(path, f"{key} is not an integer: {v!r}") from None
+
+
+def _entries(path: Path, md: dict, key: str) -> list[tuple[Any, Any]]:
+    """``(key, value)`` pairs of the metadata mapping or list ``md[key]`` (a list gives
+    ``(index, item)``), or :class:`BadInput` when it is neither."""
+    v = md.get(key)
+    if v is None:
+        return []
+    if isinstance(v, dict):
+        return list(v.items())
+    if isinstance(v, (set, frozenset)):
+        v = sorted(v, key=str)
+    if isinstance(v, (list, tuple, np.ndarray)):
+        return list(enumerate(v))
+    raise BadInput(path, f"metadata {key} is a {type(v).__name__} ({v!r}), not a dict or list")
+
+
 def scenario_log(path: Path, d: Any) -> Log:
     if not isinstance(d, dict):
         raise BadInput(path, f"top level is a {type(d).__name__}, not a ScenarioDescription dict")
@@ -128,7 +187,7 @@ def scenario_log(path: Path, d: Any) -> Log:
     tracks = d["tracks"]
     if not isinstance(tracks, dict) or not tracks:
         raise BadInput(path, "no tracks")
-    T = int(d.get("length") or 0)
+    T = _integer(path, d.get("length") or 0, "length")
     ids = [str(k) for k in tracks]
     A = len(ids)
     pos = heading = velocity = valid = None
@@ -157,22 +216,31 @@ def scenario_log(path: Path, d: Any) -> Log:
         valid[a] = v
         h = st.get("heading")
         if h is not None:
-            h = np.asarray(h, np.float64).reshape(-1)
+            try:
+                h = np.asarray(h, np.float64).reshape(-1)
+            except (TypeError, ValueError) as e:
+                raise BadInput(path, f"heading is not numeric ({e})", where) from None
             if len(h) != T:
                 raise BadInput(path, f"heading has {len(h)} steps, expected {T}", where)
             heading[a] = h
         vel = st.get("velocity")
         if vel is not None:
-            vel = np.asarray(vel, np.float64)
-            if vel.shape[0] != T or vel.ndim != 2 or vel.shape[1] < 2:
+            try:
+                vel = np.asarray(vel, np.float64)
+            except (TypeError, ValueError) as e:
+                raise BadInput(path, f"velocity is not numeric ({e})", where) from None
+            if vel.ndim != 2 or vel.shape[0] != T or vel.shape[1] < 2:
                 raise BadInput(path, f"velocity {vel.shape}, expected ({T}, 2)", where)
             velocity[a] = vel[:, :2]
-        bad = v & ~(np.isfinite(pos[a]).all(1) & np.isfinite(heading[a])
-                    & np.isfinite(velocity[a]).all(1))
-        if bad.any():
-            t = int(np.argmax(bad))
-            raise BadInput(path, f"step {t}: non-finite state (position {p[t, :2].tolist()})",
-                           where)
+        # the first valid step where a field is not finite, naming the field
+        fields = (("position", pos[a]), ("heading", heading[a]), ("velocity", velocity[a]))
+        bad = [v & ~(np.isfinite(x) if x.ndim == 1 else np.isfinite(x).all(1))
+               for _, x in fields]
+        if any(b.any() for b in bad):
+            t = min(int(np.argmax(b)) for b in bad if b.any())
+            name, x = next((n, x) for (n, x), b in zip(fields, bad) if b[t])
+            val = x[t].tolist() if x.ndim > 1 else float(x[t])
+            raise BadInput(path, f"step {t}: {name} is not finite ({val})", where)
         typ = str(tr["type"])
         if typ not in OBJECT_TYPES:
             raise BadInput(path, f"unknown object type {typ!r}", where)
@@ -186,22 +254,31 @@ def scenario_log(path: Path, d: Any) -> Log:
         if k is not None and k not in cands:
             cands.append(k)
 
-    ttp = md.get("tracks_to_predict") or {}
-    for key, val in (ttp.items() if isinstance(ttp, dict) else enumerate(ttp)):
+    for key, val in _entries(path, md, "tracks_to_predict"):
         add(val.get("track_id", key) if isinstance(val, dict) else val)
-    for x in md.get("objects_of_interest") or ():
-        add(x)
+    ooi_is_dict = isinstance(md.get("objects_of_interest"), dict)
+    for key, val in _entries(path, md, "objects_of_interest"):
+        add(key if ooi_is_dict else val)
     add(md.get("sdc_id"))
     if not cands:
         raise BadInput(path, "no focal candidate: metadata names no sdc_id, tracks_to_predict "
                              "or objects_of_interest among the tracks")
     dataset = str(md.get("dataset", "")).lower()
     if md.get("current_time_index") is not None:
-        n_past = int(md["current_time_index"]) + 1
+        cti = _integer(path, md["current_time_index"], "metadata current_time_index")
+        if not 0 <= cti < T:
+            raise BadInput(path, f"metadata current_time_index {cti} is outside 0..{T - 1}")
+        n_past = cti + 1
         future = None
     else:
         n_past, future = PROTOCOLS.get(dataset, DEFAULT_PROTOCOL)
-    dt = float(md.get("sample_rate") or 0.1)
+    try:
+        dt = float(md.get("sample_rate") or 0.1)
+        if not (np.isfinite(dt) and dt > 0):
+            raise ValueError
+    except (TypeError, ValueError, OverflowError):
+        raise BadInput(path, "metadata sample_rate is not a positive number of seconds: "
+                             f"{md.get('sample_rate')!r}") from None
     lanes = []
     short = 0
     feats = d.get("map_features") or {}
@@ -231,9 +308,11 @@ def scenario_log(path: Path, d: Any) -> Log:
     if short:
         meta["lanes_too_short"] = short
     sid = str(d.get("id") or md.get("scenario_id") or path.stem)
+    # velocity=None: computed causally per window (the stored one is a forward difference,
+    # which holds the next, future position)
     return Log(scenario_id=sid, source="scenarionet", dt=dt, n_past=n_past, track_ids=ids,
                agent_types=types, positions=pos, valid=valid, heading=heading,
-               velocity=velocity, candidates=cands, lanes=tuple(lanes), meta=meta,
+               velocity=None, candidates=cands, lanes=tuple(lanes), meta=meta,
                default_future=future)
 
 
