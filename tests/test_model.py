@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import numpy as np
@@ -707,3 +708,53 @@ def test_teacher_forcing_and_description_dropout_may_sum_to_one():
     assert cfg.teacher_forcing + cfg.description_dropout == pytest.approx(1.0)
     with pytest.raises(ValueError, match="teacher_forcing 0.9"):
         tiny_config("ours", teacher_forcing=0.9, description_dropout=0.11)
+
+
+def test_no_references_only_the_dropout_reads_empty_words(batch):
+    """Without reference tokens nothing is teacher-forced: only description dropout gives an
+    agent the empty description (it used to be teacher forcing + dropout: every agent)."""
+    m = tiny_model("ours", teacher_forcing=0.9, description_dropout=0.1).train()
+    seen = []
+    fwd = m.forward
+
+    def spy(*a, **k):
+        seen.append(k["description_mask"])
+        return fwd(*a, **k)
+
+    m.forward = spy
+    b = dataclasses.replace(batch, tokens=None)
+    g = gen(3)
+    for _ in range(20):
+        m.compute_losses(b, 2, generator=g)
+    frac = float(torch.stack(seen).float().mean())
+    assert 0.0 < frac < 0.3  # about description_dropout, not 1.0
+
+
+def test_predict_description_keys_and_agent_slots(scenes):
+    m = tiny_model("ours")
+    sc = scenes[1]  # two agents
+    ids, mask = m.encode_descriptions([sc], [{sc.track_ids[1]: "TurnLeft"}])
+    assert mask.tolist() == [[False, True, False, False]]
+    # a key that is not a str names the same track (Scene keeps ids as str)
+    ids2, mask2 = m.encode_descriptions([sc.replace(track_ids=("7", "8"))], [{8: "TurnLeft"}])
+    assert mask2.tolist() == [[False, True, False, False]] and torch.equal(ids2, ids)
+    with pytest.raises(ValueError, match="names Agent#4, but the scene has 2"):
+        m.predict([sc], 2, descriptions=[[["Yield", "Agent#4"]]])
+    m.predict([sc], 2, descriptions=[[["Yield", "Agent#2"]]])  # slot 1 exists
+
+
+def test_layout_holds_under_extreme_logits():
+    m = tiny_model("ours")
+    s = m.sentence
+    V = VOCAB.size
+    for lg in (torch.full((2, V), -2e4), torch.full((2, V), float("-inf")),
+               torch.tensor([[float("inf")] * V] * 2)):
+        for t in range(s.max_tokens):
+            out = s._constrain(lg, t)
+            assert torch.isfinite(out).all()
+            allowed = s.layout_mask[t] == 0
+            assert bool((out[:, allowed].min(1).values > out[:, ~allowed].max(1).values).all()) \
+                if (~allowed).any() else True
+    x = torch.randn(3, V, requires_grad=True)
+    out = s._constrain(x, 1)
+    assert torch.equal(out[:, s.layout_mask[1] == 0], x[:, s.layout_mask[1] == 0])

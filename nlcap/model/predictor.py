@@ -670,7 +670,8 @@ class NlcapModel(PreTrainedModel):
                 tf = tf & batch.has_tokens.bool()
                 desc = torch.where(tf.unsqueeze(-1), torch.as_tensor(tokens, device=dev),
                                    torch.full_like(torch.as_tensor(tokens, device=dev), c.pad_id))
-            else:
+            else:  # no references: nothing to teacher-force, only the dropout's empty words
+                tf = torch.zeros_like(tf)
                 desc = torch.full((b, a, c.max_tokens), c.pad_id, dtype=torch.long, device=dev)
             drop = (draw >= c.teacher_forcing) & (draw < c.teacher_forcing + c.description_dropout)
             dmask = tf | drop
@@ -744,7 +745,8 @@ class NlcapModel(PreTrainedModel):
             sel = select_agents(scene, a)
             if isinstance(d, Mapping):
                 tracks = [scene.track_ids[k] for k in sel]
-                unknown = sorted(set(map(str, d)) - set(tracks))
+                d = {str(k): v for k, v in d.items()}  # Scene keeps track ids as str
+                unknown = sorted(set(d) - set(tracks))
                 if unknown:
                     raise ValueError(f"scene {scene.scenario_id!r}: descriptions for track ids "
                                      f"{unknown} that are not among the selected agents {tracks}")
@@ -765,6 +767,13 @@ class NlcapModel(PreTrainedModel):
                     raise ValueError(f"scene {scene.scenario_id!r}, agent slot {k}: "
                                      f"{len(words)} words, at most {m - 2} fit")
                 ids[i, k] = torch.tensor(self.vocab.encode(words, max_len=m))
+                # an agent token must name one of the scene's selected agents (Agent#k is
+                # slot k - 1): a padding slot has no state to attend to
+                named = [j for j, t in enumerate(c.agent_token_ids) if bool((ids[i, k] == t).any())]
+                if named and max(named) >= len(sel):
+                    raise ValueError(f"scene {scene.scenario_id!r}, agent slot {k}: the description "
+                                     f"names Agent#{max(named) + 1}, but the scene has "
+                                     f"{len(sel)} selected agent(s)")
                 mask[i, k] = True
         return ids, mask
 

@@ -121,12 +121,14 @@ class SentenceGenerator(nn.Module):
     def _constrain(self, logits: torch.Tensor, slots: slice | int,
                    keep: torch.Tensor | None = None) -> torch.Tensor:
         """Impose the layout on ``logits`` of ``slots``: forbidden tokens get
-        -LOGIT_CLAMP. ``keep`` (``layout_mask == 0`` as the logits' dtype, all slots) may be
-        passed in when it serves many calls."""
+        -LOGIT_CLAMP. ``keep`` (``layout_mask == 0``, all slots) may be passed in when it
+        serves many calls."""
         lm = self.layout_mask[slots]
-        if keep is None:
-            return logits * (lm == 0).to(logits.dtype) + lm
-        return logits * keep[slots] + lm
+        ok = (lm == 0) if keep is None else keep[slots]
+        # allowed logits are clamped above the forbidden value, so that the layout holds even
+        # for logits below -LOGIT_CLAMP or infinite (no inf * 0 = NaN); ordinary logits pass
+        # unchanged, and so does their gradient
+        return torch.where(ok, logits.clamp(-LOGIT_CLAMP / 2, LOGIT_CLAMP), lm)
 
     def forward(self, h0: torch.Tensor, z: torch.Tensor,
                 reference: torch.Tensor | None = None) -> torch.Tensor:
@@ -165,7 +167,7 @@ class SentenceGenerator(nn.Module):
         h = c = x.new_zeros(r, hid)
         prev = x.new_zeros(r, hid)
         w = lstm_weights(self.lstm)
-        keep = (self.layout_mask == 0).to(x.dtype)  # for _constrain, once for all slots
+        keep = self.layout_mask == 0  # for _constrain, once for all slots
         all_logits, all_ids, all_hot = [], [], []
         for t in range(self.max_tokens):
             # one step of self.lstm
