@@ -204,3 +204,45 @@ def test_bddx_vocabulary_and_glove_coverage():
     assert len(toks) > 26000
     assert cov["coverage"] >= 0.97
     assert 500 < v.size < cov["types"] + 8
+
+
+def _old_vocabulary_init(self, words):
+    """Vocabulary.__init__ as it was before the Counter (quadratic ``words.count``)."""
+    words = list(words)
+    dup = {w for w in words if words.count(w) > 1}
+    if dup:
+        raise ValueError(f"duplicate vocabulary words: {sorted(dup)}")
+    clash = set(words) & set(SPECIALS)
+    if clash:
+        raise ValueError(f"vocabulary words clash with specials: {sorted(clash)}")
+    self.itos = list(SPECIALS) + words
+    self.stoi = {w: i for i, w in enumerate(self.itos)}
+
+
+def test_vocabulary_init_same_output_as_the_quadratic_one(tmp_path, monkeypatch):
+    import time
+
+    from nlcap.vocab.base import Vocabulary
+
+    counts = Counter({"the": 9, "agent": 7, "slows": 3, "down": 3, "zebra": 2, "left": 2,
+                      "caf\u00e9": 2, "rare": 1})
+    new = NaturalVocabulary.from_counts(counts, min_freq=1)
+    new.save(tmp_path / "new")
+    bad = ["b", "a", "b", "c", "a"]
+    with pytest.raises(ValueError) as e_new:
+        Vocabulary(bad)
+    with monkeypatch.context() as m:
+        m.setattr(Vocabulary, "__init__", _old_vocabulary_init)
+        old = NaturalVocabulary.from_counts(counts, min_freq=1)
+        old.save(tmp_path / "old")
+        with pytest.raises(ValueError) as e_old:
+            Vocabulary(bad)
+    assert str(e_new.value) == str(e_old.value) == "duplicate vocabulary words: ['a', 'b']"
+    assert new.itos == old.itos and new.stoi == old.stoi
+    for f in ("vocab.json", "tokenizer.json", "tokenizer_config.json"):
+        assert (tmp_path / "new" / f).read_bytes() == (tmp_path / "old" / f).read_bytes(), f
+    # linear: 60k words take milliseconds (the quadratic check took about half a minute)
+    words = [f"w{i}" for i in range(60_000)]
+    t = time.perf_counter()
+    v = NaturalVocabulary(words)
+    assert time.perf_counter() - t < 5.0 and v.size == 60_000 + len(SPECIALS) + 4

@@ -8,6 +8,7 @@ an agent without a description is all ``<pad>``.
 from __future__ import annotations
 
 import json
+from collections import Counter
 from pathlib import Path
 from typing import Sequence
 
@@ -29,7 +30,8 @@ class Vocabulary:
 
     def __init__(self, words: Sequence[str]):
         words = list(words)
-        dup = {w for w in words if words.count(w) > 1}
+        # one pass (a ``words.count`` per word was quadratic: minutes for 100k words)
+        dup = [w for w, n in Counter(words).items() if n > 1]
         if dup:
             raise ValueError(f"duplicate vocabulary words: {sorted(dup)}")
         clash = set(words) & set(SPECIALS)
