@@ -209,7 +209,8 @@ def _load_captions(path: str, vocab) -> dict[tuple[str, str], list[list[str]]]:
     toks = tokenize_many([r["caption"] for r in rows], [r["agent_slots"] for r in rows])
     out: dict[tuple[str, str], list[list[str]]] = {}
     for r, t in zip(rows, toks):
-        out.setdefault((r["scenario_id"], str(r["track_id"])), []).append(list(t))
+        if t:  # a caption with no words (imported before they were rejected) is no reference
+            out.setdefault((r["scenario_id"], str(r["track_id"])), []).append(list(t))
     return out
 
 

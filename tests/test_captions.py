@@ -109,6 +109,9 @@ def test_bad_example_every_reason_with_lines(scenes):
     ("bad time", "example-0001,veh0,The agent stops.,a,soon,3,train\n", 2),
     ("bad time", "example-0001,veh0,The agent stops.,a,-1,3,train\n", 2),
     ("bad time", "example-0001,veh0,The agent stops.,a,2,1,train\n", 2),
+    ("no words", "example-0001,veh0,...!!!,a,,,train\n", 2),
+    ("no words", 'example-0001,veh0,"-- ,,, ??",a,,,train\n', 2),
+    ("no words", "example-0001,veh0,\u200b\u00ad\ufeff,a,,,train\n", 2),
 ])
 def test_each_rejection_reason(tmp_path, scenes, reason, body, line):
     res = import_captions(_csv(tmp_path, body), scenes)
@@ -116,6 +119,37 @@ def test_each_rejection_reason(tmp_path, scenes, reason, body, line):
     assert res.reasons == {reason: 1}, [(r.reason, r.detail) for r in res.rejections]
     assert res.rejections[0].line == line
     assert reason in REASONS
+
+
+def test_caption_without_words_is_rejected_and_not_a_reference(tmp_path, scenes):
+    """A caption that tokenizes to nothing is rejected `no words` with its line; the agent's
+    next caption is its reference (it used to count as undescribed)."""
+    body = ("example-0001,veh0,...,a,,,train\n"
+            "example-0001,veh0,The agent stops.,a,,,train\n"
+            "example-0001,veh1,\u200b,a,,,train\n")
+    res = import_captions(_csv(tmp_path, body), scenes)
+    _check_reconciled(res)
+    assert res.reasons == {"no words": 2} and res.accepted == 1
+    assert [(r.line, r.reason) for r in res.rejections] == [(2, "no words"), (4, "no words")]
+    assert "no letter or digit" in res.rejections[0].detail
+
+
+def test_token_source_skips_a_stored_caption_without_words(tmp_path, scenes):
+    """A captions dataset written before `no words` existed may hold such a caption: the
+    agent's next caption is its training target, and the empty one is no BLEU reference."""
+    from nlcap.train import TokenSource
+    from nlcap.vocab.natural import NaturalVocabulary
+
+    body = ("example-0001,veh0,placeholder,a,,,train\n"
+            "example-0001,veh0,The agent stops.,a,,,train\n")
+    res = import_captions(_csv(tmp_path, body), scenes)
+    res.records[0]["caption"] = "..."  # as an older import accepted it
+    write_captions(res, tmp_path / "caps", scenes=scenes)
+    ts = TokenSource(scenes, NaturalVocabulary.build(["the agent stops"], min_freq=1), 10, 4,
+                     str(tmp_path / "caps"))
+    i = scenes.index_of("example-0001")
+    assert ts.words[i][0] == ["the", "agent", "stops"]
+    assert ts.all_refs[i][0] == [["the", "agent", "stops"]]
 
 
 def test_multiline_record_lines_and_next_record(tmp_path, scenes):

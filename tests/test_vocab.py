@@ -246,3 +246,15 @@ def test_vocabulary_init_same_output_as_the_quadratic_one(tmp_path, monkeypatch)
     t = time.perf_counter()
     v = NaturalVocabulary(words)
     assert time.perf_counter() - t < 5.0 and v.size == 60_000 + len(SPECIALS) + 4
+
+
+def test_invisible_characters_are_dropped_and_has_words_matches_tokenize():
+    from nlcap.vocab.natural import has_words
+
+    assert tokenize("slo\u00adwly") == ["slowly"]
+    assert tokenize("the a\u200bgent\ufeff stops") == ["the", "agent", "stops"]
+    assert tokenize("\u200b\u00ad") == [] and tokenize("...!!!") == []
+    texts = ["...", "-- ,,, ??", "\u200b", "\u00ad\ufeff", "x", "1", "agent 2", "ego agent",
+             "The agent stops.", "\u2014", "\u00e9", "_", "#", "___a", "\u0663"]
+    assert [has_words(t) for t in texts] == [bool(tokenize(t)) for t in texts]
+    assert [has_words(t) for t in texts[:4]] == [False] * 4

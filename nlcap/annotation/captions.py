@@ -19,6 +19,9 @@ Rejection reasons, checked in this order (:data:`REASONS`):
 ``control characters`` a control character (tab, line break, U+0000-U+001F, U+007F-U+009F,
                       U+2028/2029) in an id or the caption
 ``too long``          a caption over ``max_chars`` characters (default 300)
+``no words``          a caption with no letter or digit once normalised (only punctuation,
+                      symbols, or invisible characters such as U+200B): it tokenizes to
+                      nothing (:func:`nlcap.vocab.natural.has_words`)
 ``bad split``         ``split`` other than train / val / test (aliases: validation, dev)
 ``bad time``          ``start_time`` / ``end_time`` not a number >= 0, or start > end
 ``unknown scenario``  no scene with this ``scenario_id`` in the scene dataset
@@ -71,6 +74,7 @@ from pathlib import Path
 from typing import Any, Iterable, Iterator, Sequence
 
 from ..data import gc_paused
+from ..vocab.natural import has_words
 
 REQUIRED_COLUMNS = ("scenario_id", "track_id", "caption")
 OPTIONAL_COLUMNS = ("annotator", "start_time", "end_time", "split")
@@ -81,11 +85,13 @@ MAX_CHARS = 300
 MACHINE_PREFIX = "machine:"
 FORMAT_VERSION = 1
 SUMMARY_FILE = "captions.json"
+NO_WORDS = ("no letter or digit after normalisation (only punctuation, symbols or "
+            "invisible characters)")
 REPORT_COLUMNS = ("line", "end_line", "reason", "detail", "scenario_id", "track_id", "caption")
 
 REASONS = (
     "malformed CSV", "not UTF-8", "too few fields", "too many fields", "empty",
-    "control characters", "too long", "bad split", "bad time", "unknown scenario",
+    "control characters", "too long", "no words", "bad split", "bad time", "unknown scenario",
     "unknown track", "duplicate", "no split",
 )
 
@@ -328,6 +334,9 @@ def import_captions(csv_path: str | os.PathLike, scenes=None, *, max_chars: int 
         if len(cap) > max_chars:
             reject("too long", f"{len(cap)} characters > {max_chars}", sid, tid, cap)
             continue
+        if not has_words(cap):
+            reject("no words", NO_WORDS, sid, tid, cap)
+            continue
         split_raw = get("split").strip()
         if split_raw:
             split = SPLIT_ALIASES.get(split_raw.lower())
@@ -464,6 +473,9 @@ def import_bddx(path: str | os.PathLike, *, max_chars: int = MAX_CHARS) -> Impor
                 continue
             if len(cap) > max_chars:
                 reject("too long", f"{len(cap)} characters > {max_chars}")
+                continue
+            if not has_words(cap):
+                reject("no words", NO_WORDS)
                 continue
             try:
                 t0, t1 = _parse_time(t0s), _parse_time(t1s)

@@ -4,7 +4,9 @@ Tokenization (:func:`tokenize`) runs spaCy's rule-based English tokenizer from a
 pipeline (``spacy.blank("en")``: no model, nothing downloaded), with this normalisation,
 in order (version :data:`NORMALIZATION_VERSION`):
 
-1. Unicode NFKC; typographic quotes and dashes become ASCII (``’`` -> ``'``); lower-case.
+1. Unicode NFKC; invisible format characters (category Cf: soft hyphen, zero-width
+   space, BOM...) dropped; typographic quotes and dashes become ASCII (``’`` -> ``'``);
+   lower-case.
 2. ``#``, slashes and brackets are split off (``agent#2`` -> ``agent # 2``); punctuation
    glued between two words or to the start of a word is a break (``down.and`` ->
    ``down and``, ``.because`` -> ``because``); digits are split from letters
@@ -114,7 +116,18 @@ def spacy_tokenizer():
 def _prepare(text: str) -> str:
     if not text.isascii():
         text = unicodedata.normalize("NFKC", text)
+        # invisible format characters (category Cf: soft hyphen, zero-width space / joiners,
+        # BOM, bidi marks) are dropped, so "slo\u00adwly" is "slowly", not a word of its own
+        if any(unicodedata.category(c) == "Cf" for c in text):
+            text = "".join(c for c in text if unicodedata.category(c) != "Cf")
     return _SPLITS.sub(" ", text.translate(_TRANSLATE).lower())
+
+
+def has_words(text: str) -> bool:
+    """Whether :func:`tokenize` gives at least one token (a letter or digit survives the
+    normalisation); cheap, no spaCy. A caption of punctuation, symbols or invisible
+    characters only has none."""
+    return _WORDLIKE.search(_prepare(text)) is not None
 
 
 _SPECIAL_FIRST = REFERENCE_NOUNS | {"ego"}
