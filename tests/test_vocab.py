@@ -35,6 +35,11 @@ REAL = ROOT.parent / "shared" / "data" / "real"
     ("stops (left/right)", ["stops", "left", "right"]),
     ("stays 3 meters behind car 2", ["stays", "3", "meters", "behind", "Agent#2"]),
     ("the car 3 m ahead", ["the", "car", "3", "m", "ahead"]),
+    # abbreviations of single letters stay one token, periods kept, as GloVe has them;
+    # no other token keeps a period
+    ("U.S. road, i.e. here", ["u.s.", "road", "i.e.", "here"]),
+    ("e.g. at 5 p.m. in lane b.", ["e.g.", "at", "5", "p.m.", "in", "lane", "b"]),
+    ("lane a.then the u.s.army", ["lane", "a", "then", "the", "u.s.", "army"]),
 ])
 def test_normalisation(text, tokens):
     assert tokenize(text) == tokens
@@ -258,3 +263,13 @@ def test_invisible_characters_are_dropped_and_has_words_matches_tokenize():
              "The agent stops.", "\u2014", "\u00e9", "_", "#", "___a", "\u0663"]
     assert [has_words(t) for t in texts] == [bool(tokenize(t)) for t in texts]
     assert [has_words(t) for t in texts[:4]] == [False] * 4
+
+
+def test_abbreviations_are_glove_tokens():
+    from nlcap.vocab.embeddings import load_vectors
+
+    kv = load_vectors()
+    toks = tokenize("The U.S. car, e.g. at 9 a.m., stops in lane b.")
+    assert toks == ["the", "u.s.", "car", "e.g.", "at", "9", "a.m.", "stops", "in", "lane", "b"]
+    assert all(t in kv.key_to_index for t in toks)
+    assert not any(t.endswith(".") for t in tokenize("the car in lane b. stops. mr. x"))

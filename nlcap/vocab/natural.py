@@ -9,11 +9,14 @@ in order (version :data:`NORMALIZATION_VERSION`):
    lower-case.
 2. ``#``, slashes and brackets are split off (``agent#2`` -> ``agent # 2``); punctuation
    glued between two words or to the start of a word is a break (``down.and`` ->
-   ``down and``, ``.because`` -> ``because``); digits are split from letters
+   ``down and``, ``.because`` -> ``because``), except in abbreviations of single letters
+   (``u.s.``, ``e.g.``, ``a.m.``); digits are split from letters
    (``agent2`` -> ``agent 2``, ``10mph`` -> ``10 mph``) except ordinals (``2nd`` stays).
 3. spaCy tokenizes; every token without a letter or digit (punctuation, symbols) is
-   removed. Clitics stay tokens of their own (``it's`` -> ``it 's``, ``can't`` -> ``ca n't``,
-   as GloVe has them).
+   removed, and final periods are removed from the others except those abbreviations,
+   which stay one token with their periods, as GloVe has them (``U.S.`` -> ``u.s.``,
+   ``lane b.`` -> ``lane b``). Clitics stay tokens of their own (``it's`` -> ``it 's``,
+   ``can't`` -> ``ca n't``, as GloVe has them).
 4. Spelling variants are normalised (:data:`SPELLING`: British -> American, a few run-on
    words such as ``uturn`` -> ``u turn``).
 5. ``ego agent`` -> ``agent``.
@@ -53,6 +56,9 @@ from typing import Iterable, Mapping, Sequence
 
 from .base import AGENT_TOKENS, BOS, EOS, PAD, SPECIALS, UNK, VOCAB_KINDS, Vocabulary
 
+#: Still 1 after the rules for invisible (Cf) characters and single-letter abbreviations
+#: were added: they change the tokens of none of the 26,222 BDD-X captions, so vocabularies
+#: built before them stay loadable (one built from text with "u.s." may hold "u", "s.").
 NORMALIZATION_VERSION = 1
 
 #: Spelling variants -> the form used in the vocabulary (GloVe 6B has both, but one word
@@ -89,11 +95,17 @@ _TRANSLATE = str.maketrans({
     "\u2010": "-", "\u2011": "-", "\u2012": "-", "\u2013": "-", "\u2014": "-", "\u2212": "-",
     "#": " # ", "/": " / ", "(": " ( ", ")": " ) ", "[": " [ ", "]": " ] ",
 })
-# one pass: punctuation glued between two words or to the start of a word -> a space;
-# letters|digits -> a space
+# one pass: punctuation glued between two words or to the start of a word -> a space
+# (but not the period after a single letter that a letter and a period follow: "u.s.",
+# "e.g.", "a.m." stay whole); letters|digits -> a space
 # (but not before ordinal suffixes: "2nd" stays)
-_SPLITS = re.compile(r"(?:(?<=[^\W\d_])|(?<!\S))[.,;:!?]+(?=[^\W\d_])|(?<=[^\W\d_])(?=\d)"
+_SPLITS = re.compile(r"(?:(?<=[^\W\d_])|(?<!\S))"
+                     r"(?!(?<![^\W_][^\W\d_])(?<=[^\W\d_])\.(?=[^\W\d_]\.))"
+                     r"[.,;:!?]+(?=[^\W\d_])|(?<=[^\W\d_])(?=\d)"
                      r"|(?<=\d)(?=[^\W\d_])(?!(?:st|nd|rd|th)\b)")
+# an abbreviation of single letters whose last period spaCy split off ("u.s" of "u.s.")
+_ABBR_CUT = re.compile(r"(?:[^\W\d_]\.)+[^\W\d_]")
+_ABBR = re.compile(r"(?:[^\W\d_]\.){2,}")
 _WORDLIKE = re.compile(r"[^\W_]")
 _REF_FILLERS = frozenset({"number", "no", "nr", "num"})
 
@@ -139,6 +151,8 @@ def _finish(raw: Iterable[str], agent_slots: Sequence[int] | None) -> list[str]:
     for t in raw:
         if not (t.isalnum() or _WORDLIKE.search(t)):
             continue  # punctuation / symbols
+        if "." in t and not t.isalnum():
+            t = _dotted(t)
         s = SPELLING.get(t)
         if s is None:
             toks.append(t)
@@ -167,6 +181,16 @@ def _finish(raw: Iterable[str], agent_slots: Sequence[int] | None) -> list[str]:
         out.append(t)
         i += 1
     return out
+
+
+def _dotted(t: str) -> str:
+    """A single-letter abbreviation keeps its periods, as GloVe has it ("u.s" and "u.s."
+    -> "u.s."); any other token loses its final periods ("b." of "lane b." -> "b")."""
+    if _ABBR_CUT.fullmatch(t):
+        return t + "."
+    if t.endswith(".") and not _ABBR.fullmatch(t):
+        return t.rstrip(".")
+    return t
 
 
 def agent_token(number: int, agent_slots: Sequence[int] | None) -> str | None:
