@@ -68,7 +68,12 @@ def test_example_file_all_accepted(scenes):
     veh0 = [r for r in res.records if (r["scenario_id"], r["track_id"]) == ("example-0001", "veh0")]
     assert len(veh0) == 3
     assert res.summary()["machine_written"] == 1
-    assert res.summary()["splits"] == {"train": 14, "val": 3, "test": 4}
+    # a caption is in its scene's split (the one training uses): the three marked val
+    # (lines 11, 12, 21) are on scenes that hash to train, and are counted
+    assert res.summary()["splits"] == {"train": 17, "test": 4}
+    assert res.summary()["split_mismatch"] == 3
+    assert res.summary()["split_mismatch_lines"] == [11, 12, 21]
+    assert all(r["split"] == default_split(r["scenario_id"]) for r in res.records)
     for r in res.records:
         scene = scenes[scenes.index_of(r["scenario_id"])]
         sel = select_agents(scene, 4)
@@ -223,7 +228,10 @@ def test_write_load_and_tokens_by_scene(tmp_path, scenes):
     rows = list(caps)
     assert rows[0]["caption"] == res.records[0]["caption"]
     assert rows[0]["agent_slots"] == res.records[0]["agent_slots"]
-    assert len(caps.texts(("train",))) == 14
+    assert len(caps.texts(("train",))) == 17 and len(caps.texts(["val"])) == 0
+    assert len(caps.texts(["test", "testing"])) == 4
+    with pytest.raises(ValueError, match="unknown split"):
+        caps.texts(["tset"])
     from nlcap.vocab.natural import NaturalVocabulary
 
     vocab = NaturalVocabulary.build(caps.texts(None), min_freq=1)
@@ -259,6 +267,42 @@ def test_cli_import_json_and_report(tmp_path, scenes_dir, capsys):
         rows = list(csv.DictReader(f))
     assert len(rows) == 12 and rows[0]["line"] == "3" and rows[0]["reason"] == "empty"
     assert load_captions(tmp_path / "caps").summary["rejected"] == 12
+
+
+def test_scene_split_is_authoritative_for_vocab_build(tmp_path, scenes_dir, scenes, capsys):
+    """`vocab build --splits` takes a scene-joined caption in its scene's split (the one
+    training uses), also from a captions dataset that stored the CSV's split; the import
+    reports the disagreements; an unknown split name is an error."""
+    caps = tmp_path / "caps"
+    assert main(["captions", "import", str(EXAMPLES / "captions_example.csv"), "--scenes",
+                 str(scenes_dir), "--out", str(caps)]) == 0
+    out = capsys.readouterr().out
+    assert "3 captions declare a split other than their scene's (lines 11, 12, 21)" in out
+    # as an older import stored it: the CSV's split
+    res = import_captions(EXAMPLES / "captions_example.csv", scenes)
+    with open(EXAMPLES / "captions_example.csv", newline="") as f:
+        declared = [row[6] for row in csv.reader(f)]  # one line per record in this file
+    for r in res.records:
+        r["split"] = declared[r["line"] - 1]
+    assert sum(r["split"] == "val" for r in res.records) == 3
+    write_captions(res, tmp_path / "old", scenes=scenes)
+    for d in (caps, tmp_path / "old"):
+        assert len(load_captions(d).texts(["train"])) == 17
+        v = tmp_path / f"v_{d.name}"
+        assert main(["vocab", "build", "--captions", str(d), "--out", str(v), "--glove", "none",
+                     "--min-freq", "1", "--json"]) == 0
+        assert json.loads(capsys.readouterr().out)["captions"] == 17
+        # no scene of the example hashes to val: the val-marked captions are not val
+        assert main(["vocab", "build", "--captions", str(d), "--out", str(v) + "val",
+                     "--glove", "none", "--splits", "val"]) == 1
+        assert "no captions in split" in capsys.readouterr().err
+    assert main(["vocab", "build", "--captions", str(caps), "--out", str(tmp_path / "w"),
+                 "--glove", "none", "--splits", "train,tset"]) == 2
+    err = capsys.readouterr().err
+    assert "tset" in err and "unknown split" in err and not (tmp_path / "w").exists()
+    assert main(["vocab", "build", "--captions", str(caps), "--out", str(tmp_path / "w"),
+                 "--glove", "none", "--splits", "training,dev", "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["splits"] == ["train", "val"]
 
 
 def test_cli_import_errors(tmp_path, scenes_dir, capsys):

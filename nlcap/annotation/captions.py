@@ -48,7 +48,12 @@ caption            str       the caption (NFC, surrounding spaces stripped)
 annotator          str       "" if not given; ``machine:...`` marks machine-written captions
 start_time         f64/null  seconds after t = 0 that the caption starts to describe
 end_time           f64/null  ... and ends
-split              str       train / val / test (from the CSV, else :func:`default_split`)
+split              str       train / val / test. With a scene join: the scene's split,
+                             :func:`default_split` of the scenario id, the one training and
+                             evaluation use (a CSV ``split`` that disagrees is kept out and
+                             counted: ``split_mismatch`` in ``captions.json``); without one
+                             (BDD-X, no scenes): from the CSV or the lists, else
+                             :func:`default_split`
 line               int32     first line of the record in the source file
 source_file        str       source file name
 machine_written    bool      ``annotator`` starts with ``machine:``
@@ -287,6 +292,7 @@ def import_captions(csv_path: str | os.PathLike, scenes=None, *, max_chars: int 
     res.ignored_columns = [n for n in names if n not in REQUIRED_COLUMNS + OPTIONAL_COLUMNS]
     col = {n: i for i, n in enumerate(names)}
     seen: dict[tuple[str, str, str], int] = {}
+    mismatch: list[int] = []  # lines whose CSV split is not their scene's
 
     for first, last, row, err in records:
         def reject(reason: str, detail: str, sid: str = "", tid: str = "", cap: str = "") -> None:
@@ -345,7 +351,7 @@ def import_captions(csv_path: str | os.PathLike, scenes=None, *, max_chars: int 
                        sid, tid, cap)
                 continue
         else:
-            split = default_split(sid)
+            split = None
         try:
             t0, t1 = _parse_time(get("start_time")), _parse_time(get("end_time"))
         except ValueError:
@@ -374,6 +380,14 @@ def import_captions(csv_path: str | os.PathLike, scenes=None, *, max_chars: int 
             reject("duplicate", f"same caption as line {seen[key]}", sid, tid, cap)
             continue
         seen[key] = first
+        if index is not None:
+            # the scene's split is authoritative (training and evaluation split scenes by it)
+            scene_split = default_split(sid)
+            if split is not None and split != scene_split:
+                mismatch.append(first)
+            split = scene_split
+        elif split is None:
+            split = default_split(sid)
         annotator = get("annotator").strip()
         res.records.append({
             "scenario_id": sid, "track_id": tid, "agent_index": agent_index, "slot": slot,
@@ -385,6 +399,8 @@ def import_captions(csv_path: str | os.PathLike, scenes=None, *, max_chars: int 
         res.extra["unselected"] = sum(1 for r in res.records if r["slot"] < 0)
         res.extra["scenes_with_captions"] = len({r["scenario_id"] for r in res.records})
         res.extra["max_agents"] = max_agents
+        res.extra["split_mismatch"] = len(mismatch)
+        res.extra["split_mismatch_lines"] = mismatch[:20]
     return res
 
 
@@ -607,10 +623,37 @@ class CaptionSet:
                 yield {k: batch[k][i] for k in keys}
 
     def texts(self, splits: Sequence[str] | None = ("train",)) -> list[tuple[str, list | None]]:
-        """``(caption, agent_slots)`` of the captions in ``splits`` (None: all)."""
-        cap, slots, split = self.hf["caption"], self.hf["agent_slots"], self.hf["split"]
-        want = None if splits is None else set(splits)
-        return [(c, s) for c, s, sp in zip(cap, slots, split) if want is None or sp in want]
+        """``(caption, agent_slots)`` of the captions in ``splits`` (None: all), by
+        :func:`caption_split` (a scene-joined caption is in its scene's split)."""
+        if splits is None:
+            return list(zip(self.hf["caption"], self.hf["agent_slots"]))
+        want = set(check_splits(splits))
+        cols = (self.hf[k] for k in ("caption", "agent_slots", "split", "scenario_id"))
+        return [(c, s) for c, s, sp, sid in zip(*cols)
+                if caption_split(sp, sid, s) in want]
+
+
+def caption_split(split: str, scenario_id: str, agent_slots) -> str:
+    """The split a stored caption belongs to: its scene's (:func:`default_split`, as in
+    training) when it was joined to a scene (``agent_slots`` not null), else its own
+    ``split``. Captions datasets written before the scene's split was stored may hold the
+    CSV's split for joined rows: this gives the scene's all the same."""
+    return default_split(scenario_id) if agent_slots is not None else split
+
+
+def check_splits(splits: Iterable[str]) -> list[str]:
+    """Split names (aliases allowed, see :data:`SPLIT_ALIASES`) as train / val / test;
+    ``ValueError`` naming any unknown one."""
+    out, bad = [], []
+    for s in splits:
+        c = SPLIT_ALIASES.get(str(s).strip().lower())
+        if c is None:
+            bad.append(s)
+        elif c not in out:
+            out.append(c)
+    if bad:
+        raise ValueError(f"unknown split(s) {bad}: choose from {list(SPLITS)}")
+    return out
 
 
 def load_captions(path: str | os.PathLike) -> CaptionSet:
@@ -625,7 +668,9 @@ def tokens_by_scene(captions: CaptionSet | Iterable[dict[str, Any]], vocab, max_
     ``vocab`` is a :class:`~nlcap.vocab.natural.NaturalVocabulary`."""
     from ..vocab.natural import tokenize_many
 
-    rows = [r for r in captions if r["slot"] >= 0 and (splits is None or r["split"] in splits)]
+    want = None if splits is None else set(check_splits(splits))
+    rows = [r for r in captions if r["slot"] >= 0 and (
+        want is None or caption_split(r["split"], r["scenario_id"], r["agent_slots"]) in want)]
     toks = tokenize_many([r["caption"] for r in rows], [r["agent_slots"] for r in rows])
     out: dict[str, list[tuple[int, list[int]]]] = {}
     for r, t in zip(rows, toks):

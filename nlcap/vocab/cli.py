@@ -79,7 +79,8 @@ def register(sub) -> None:
     b.add_argument("--max-size", type=positive_int, default=None,
                    help="largest vocabulary, specials and Agent#k included (default: no cap)")
     b.add_argument("--splits", default="train",
-                   help="comma-separated caption splits to build from (default train)")
+                   help="comma-separated caption splits to build from (default train); a "
+                   "caption joined to a scene is in its scene's split, as in training")
     b.add_argument("--seed", type=nonneg_int, default=0,
                    help="seed of the random rows of OOV words (default 0)")
     b.add_argument("--overwrite", action="store_true", help="replace VOCABDIR if it exists")
@@ -149,6 +150,11 @@ def cmd_import(a) -> int:
                      "pass --report FILE for the rejected rows; first ones:")
         if not report:
             lines += [f"  line {r.line}: {r.reason}: {r.detail}" for r in res.rejections[:5]]
+    if out.get("split_mismatch"):
+        shown = ", ".join(map(str, out["split_mismatch_lines"][:5]))
+        lines.append(f"{out['split_mismatch']} captions declare a split other than their "
+                     f"scene's (lines {shown}{', ...' if out['split_mismatch'] > 5 else ''}): "
+                     "the scene's split is used, as in training")
     if out.get("unselected"):
         lines.append(f"{out['unselected']} captions describe agents outside the "
                      f"{a.max_agents} selected (slot -1)")
@@ -180,7 +186,7 @@ def cmd_write(a) -> int:
 
 # ---------------------------------------------------------------------------- vocab
 def cmd_vocab_build(a) -> int:
-    from ..annotation.captions import CaptionError, load_captions
+    from ..annotation.captions import CaptionError, check_splits, load_captions
     from .embeddings import (VectorsError, embedding_matrix, load_vectors, save_embeddings,
                              source_name, token_coverage)
     from .natural import NaturalVocabulary, spacy_tokenizer, tokenize_many
@@ -188,6 +194,10 @@ def cmd_vocab_build(a) -> int:
     splits = [s.strip() for s in a.splits.split(",") if s.strip()]
     if not splits:
         raise UsageError("--splits: give at least one split (e.g. train)")
+    try:
+        splits = check_splits(splits)
+    except ValueError as e:
+        raise UsageError(f"--splits: {e}") from None
     out = Path(a.out)
     if out.exists() and not a.overwrite:
         raise CommandError(f"{out} already exists (pass --overwrite to replace it)")
