@@ -273,3 +273,25 @@ def test_abbreviations_are_glove_tokens():
     assert toks == ["the", "u.s.", "car", "e.g.", "at", "9", "a.m.", "stops", "in", "lane", "b"]
     assert all(t in kv.key_to_index for t in toks)
     assert not any(t.endswith(".") for t in tokenize("the car in lane b. stops. mr. x"))
+
+
+def test_cli_vocab_build_reports_the_captions_max_tokens_cuts(tmp_path, capsys):
+    long = "The agent slows down gently behind the other car and then turns left."  # 13
+    rows = [(f"s{i}", long, "train") for i in range(3)] + \
+        [(f"t{i}", "The agent stops.", "train") for i in range(5)]
+    caps = _captions_dir(tmp_path, rows)
+    args = ["vocab", "build", "--captions", str(caps), "--glove", "none", "--min-freq", "1"]
+    assert main(args + ["--out", str(tmp_path / "v"), "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["max_tokens"] == 10 and out["captions_over_max_tokens"] == 3
+    assert out["share_over_max_tokens"] == 3 / 8
+    assert out["tokens_per_caption"] == {"mean": 6.75, "median": 3, "p90": 13, "max": 13}
+    assert json.loads((tmp_path / "v" / "build.json").read_text())["captions_over_max_tokens"] == 3
+    assert main(args + ["--out", str(tmp_path / "w"), "--max-tokens", "15"]) == 0
+    text = capsys.readouterr().out
+    assert "0 of 8 captions (0.0 %) have more than max_tokens - 2 = 13 words" in text
+    assert main(args + ["--out", str(tmp_path / "x"), "--max-tokens", "2"]) == 2
+    # the model's default is the report's default
+    from nlcap.model import NlcapConfig
+
+    assert NlcapConfig.for_vocabulary(NaturalVocabulary(["a"])).max_tokens == 10

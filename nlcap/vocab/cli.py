@@ -81,6 +81,10 @@ def register(sub) -> None:
     b.add_argument("--splits", default="train",
                    help="comma-separated caption splits to build from (default train); a "
                    "caption joined to a scene is in its scene's split, as in training")
+    b.add_argument("--max-tokens", type=positive_int, default=10,
+                   help="the model's description length, <bos> and <eos> included, for the "
+                   "report of the captions it cuts (default 10, the model's default; set it "
+                   "for training with model: {max_tokens: N} in the config)")
     b.add_argument("--seed", type=nonneg_int, default=0,
                    help="seed of the random rows of OOV words (default 0)")
     b.add_argument("--overwrite", action="store_true", help="replace VOCABDIR if it exists")
@@ -198,6 +202,8 @@ def cmd_vocab_build(a) -> int:
         splits = check_splits(splits)
     except ValueError as e:
         raise UsageError(f"--splits: {e}") from None
+    if a.max_tokens < 3:
+        raise UsageError("--max-tokens: at least 3 (<bos>, a word, <eos>)")
     out = Path(a.out)
     if out.exists() and not a.overwrite:
         raise CommandError(f"{out} already exists (pass --overwrite to replace it)")
@@ -222,6 +228,9 @@ def cmd_vocab_build(a) -> int:
     except ValueError as e:
         raise UsageError(str(e)) from None
     t_tok = time.perf_counter() - t
+    lens = sorted(len(tk) for tk in toks)
+    room = a.max_tokens - 2
+    over = sum(n > room for n in lens)
     n_tokens = sum(counts.values())
     in_vocab = sum(c for w, c in counts.items() if w in vocab.stoi)
     info = {"vocab_size": vocab.size, "captions": len(texts), "tokens": n_tokens,
@@ -229,6 +238,12 @@ def cmd_vocab_build(a) -> int:
             "splits": splits, "unk_rate": 1 - in_vocab / n_tokens if n_tokens else 0.0,
             "agent_tokens": sum(counts[x] for x in vocab.words if x.startswith("Agent#")),
             "captions_per_s": round(len(texts) / t_tok, 1) if t_tok else 0.0,
+            "tokens_per_caption": {"mean": round(sum(lens) / len(lens), 2),
+                                   "median": lens[len(lens) // 2],
+                                   "p90": lens[min(len(lens) - 1, int(0.9 * len(lens)))],
+                                   "max": lens[-1]},
+            "max_tokens": a.max_tokens, "captions_over_max_tokens": over,
+            "share_over_max_tokens": over / len(lens),
             "out": str(out), "glove": None, "glove_coverage": None, "oov_examples": []}
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.tmp-", dir=out.parent))
@@ -260,7 +275,11 @@ def cmd_vocab_build(a) -> int:
         f"({info['glove']})"
     lines = [f"vocabulary of {vocab.size} entries from {len(texts)} captions "
              f"({n_tokens} tokens, {len(counts)} types; unk rate "
-             f"{100 * info['unk_rate']:.2f} %) -> {out}", cov_txt]
+             f"{100 * info['unk_rate']:.2f} %) -> {out}", cov_txt,
+             f"{over} of {len(lens)} captions ({100 * over / len(lens):.1f} %) have more than "
+             f"max_tokens - 2 = {room} words and are cut to {room} in training (mean "
+             f"{info['tokens_per_caption']['mean']}, longest {lens[-1]}; --max-tokens N "
+             "here, model: {max_tokens: N} in the training config)"]
     if info["oov_examples"]:
         lines.append(f"words without a vector: {', '.join(info['oov_examples'][:10])}")
     _print(info, a.json, lines)
