@@ -186,6 +186,9 @@ def evaluate(ds: SceneDataset, model=None, *, split: str = "test", seed: int = 0
     }
     if model is not None:
         res["noise_scale"] = float(noise_scale)
+    if captions is not None:
+        # over the whole dataset: the captions matched, and the references cut to max_tokens
+        res["captions"] = dict(tokens.report)
     for tag in ("1", "3"):
         for c, name in (("i", ""), ("a", "_argoverse")):
             res[f"minADE@{tag}s{name}"] = M.nanmean_count(cat[f"ade{tag}{c}"])[0]

@@ -152,8 +152,21 @@ class TokenSource:
 
     synthetic: the ``descriptions`` column written by ``nlcap annotate`` (for each scene
     agent, a list of words; ``Agent#k`` refers to slot k of :func:`select_agents`).
-    natural: the first caption of each agent from a captions dataset (``nlcap captions
-    import``), tokenized by the natural vocabulary; all captions are kept for BLEU.
+    natural: the first caption (with words) of each agent from a captions dataset (``nlcap
+    captions import``), tokenized by the natural vocabulary; all captions are kept for BLEU.
+
+    A caption is matched to the scene dataset by ``(scenario_id, track_id)``; when none of
+    the captions matches, the captions belong to other scenes and this refuses
+    (``ValueError`` naming both paths). The agents' slots are *recomputed* from these scenes
+    and ``max_agents`` (the model's), not read from the captions dataset: "agent K" must
+    become the ``Agent#k`` of the slot the model gives that agent now, and the slots stored
+    at import are those of the import's ``--max-agents`` and scenes, which may differ (then
+    a stored slot can name an agent the model does not see, or miss one it does). The
+    captions whose stored slots differ are counted (``slots_recomputed``).
+
+    ``report`` (also :meth:`summary_line`): what was matched, and the descriptions longer
+    than the ``M - 2`` content tokens a description has, which :meth:`ids` cuts
+    (``targets_truncated``, ``target_tokens_cut``, ``longest_target``).
     """
 
     def __init__(self, ds: SceneDataset, vocab, max_tokens: int, max_agents: int = 4,
@@ -163,20 +176,24 @@ class TokenSource:
         self.max_agents = max_agents
         self.words: list[list[list[str]] | None] = []  # per scene, per slot: words
         self.all_refs: list[list[list[list[str]]]] = []  # per scene, per slot: references
+        self.report: dict[str, Any] = {"source": "captions" if captions else "descriptions",
+                                       "max_tokens": max_tokens, "max_agents": max_agents}
         meta_rows = None
         if not captions and "descriptions" not in ds.columns:
             raise ValueError(f"{ds.path}: no descriptions; run `nlcap annotate {ds.path}` first "
                              "(or pass captions for the natural vocabulary)")
         with gc_paused():  # hundreds of thousands of word lists, no cycles
+            scenes = ds.agent_slots(max_agents)
             if captions:
-                by_key = _load_captions(captions, vocab)
+                by_key = _load_captions(captions, vocab, ds, scenes, max_agents, self.report)
             else:
                 by_key = None
                 meta_rows = ds.column("descriptions")
-            self._fill(ds, meta_rows, by_key, max_agents)
+            self._fill(scenes, meta_rows, by_key)
+        self._count()
 
-    def _fill(self, ds: SceneDataset, meta_rows, by_key, max_agents: int) -> None:
-        for i, (sid, tracks, sel) in enumerate(ds.agent_slots(max_agents)):
+    def _fill(self, scenes, meta_rows, by_key) -> None:
+        for i, (sid, tracks, sel) in enumerate(scenes):
             if by_key is None:
                 per_agent = meta_rows[i] or []
                 slots = [list(per_agent[a]) if a < len(per_agent) and per_agent[a] else []
@@ -188,6 +205,37 @@ class TokenSource:
             self.words.append(slots if any(slots) else None)
             self.all_refs.append(refs)
 
+    def _count(self) -> None:
+        room = self.m - 2
+        lens = [len(x) for w in self.words if w is not None for x in w if x]
+        over = [n - room for n in lens if n > room]
+        self.report.update({
+            "scenes": len(self.words), "scenes_described": int(self.described().sum()),
+            "agents_described": len(lens), "targets_truncated": len(over), "target_tokens_cut": int(sum(over)),
+            "longest_target": max(lens, default=0),
+            "references_truncated": sum(len(x) > room for refs in self.all_refs
+                                        for r in refs for x in r)})
+
+    def summary_line(self) -> str:
+        r = self.report
+        head = ""
+        if r["source"] == "captions":
+            head = (f"captions {r['captions_path']}: {r['captions_matched']} of "
+                    f"{r['captions']} match an agent of {r['scenes_path']} "
+                    f"({r['captions_selected']} of a selected agent); ")
+            if r.get("slots_recomputed"):
+                head += (f"agent slots recomputed for {r['slots_recomputed']} captions "
+                         f"(imported with max_agents {r['captions_max_agents']}); ")
+            if r.get("scenes_fingerprint_match") is False:
+                head += "the captions were imported against other scenes (fingerprint); "
+        t = r["agents_described"]
+        share = f" ({100 * r['targets_truncated'] / t:.0f} %)" if t else ""
+        return (f"{head}{r['agents_described']} agents in {r['scenes_described']} of "
+                f"{r['scenes']} scenes described; {r['targets_truncated']} of {t} "
+                f"descriptions{share} cut to max_tokens - 2 = {self.m - 2} words "
+                f"({r['target_tokens_cut']} words lost, longest {r['longest_target']}; set "
+                "model: {max_tokens: N} in the training config for more)")
+
     def ids(self, i: int) -> np.ndarray | None:
         w = self.words[i]
         if w is None:
@@ -196,21 +244,58 @@ class TokenSource:
                         np.int64)
 
     def described(self) -> np.ndarray:
-        return np.array([w is not None for w in self.words])
+        return np.array([w is not None for w in self.words], bool)
 
 
-def _load_captions(path: str, vocab) -> dict[tuple[str, str], list[list[str]]]:
-    """All captions per (scenario, track), tokenized with the agents' slots (``agent K`` ->
-    ``Agent#k`` of that agent's slot)."""
+def _load_captions(path: str, vocab, ds: SceneDataset, scenes, max_agents: int,
+                   report: dict[str, Any]) -> dict[tuple[str, str], list[list[str]]]:
+    """All captions per (scenario, track) that match an agent of ``ds``, tokenized with the
+    agents' slots recomputed from ``scenes`` (``ds.agent_slots(max_agents)``; ``agent K``
+    -> ``Agent#k`` of that agent's slot); the counts go into ``report``."""
     from .annotation.captions import load_captions
     from .vocab.natural import tokenize_many
 
-    rows = list(load_captions(path))
-    toks = tokenize_many([r["caption"] for r in rows], [r["agent_slots"] for r in rows])
+    cs = load_captions(path)
+    slots_of: dict[str, tuple[tuple[str, ...], list[int]]] = {}
+    for sid, tracks, sel in scenes:
+        if sid not in slots_of:  # the first scene of an id counts, as at import
+            sl = [-1] * len(tracks)
+            for slot, a in enumerate(sel):
+                sl[a] = slot
+            slots_of[sid] = (tracks, sl)
+    rows, slots, changed, selected = [], [], 0, 0
+    for r in cs:
+        hit = slots_of.get(r["scenario_id"])
+        if hit is None or str(r["track_id"]) not in hit[0]:
+            continue
+        tracks, sl = hit
+        rows.append(r)
+        slots.append(sl)
+        changed += r["agent_slots"] is not None and list(r["agent_slots"]) != sl
+        selected += sl[tracks.index(str(r["track_id"]))] >= 0
+    imported = cs.summary.get("scenes") or {}
+    fp_now, fp_then = ds.summary.get("fingerprint"), imported.get("fingerprint")
+    report.update({
+        "captions_path": str(path), "scenes_path": str(ds.path), "captions": len(cs),
+        "captions_matched": len(rows), "captions_selected": selected,
+        "captions_max_agents": cs.summary.get("max_agents"), "slots_recomputed": changed,
+        "scenes_fingerprint_match": None if not (fp_now and fp_then) else fp_now == fp_then})
+    if not rows:
+        raise ValueError(
+            f"{path}: none of its {len(cs)} captions matches an agent (scenario_id, track_id) "
+            f"of the scenes {ds.path}"
+            + (f" (the captions were imported against {imported['path']})"
+               if imported.get("path") else " (they were imported without scenes)")
+            + "; import the captions against these scenes (nlcap captions import --scenes)")
+    toks = tokenize_many([r["caption"] for r in rows], slots)
     out: dict[tuple[str, str], list[list[str]]] = {}
+    no_words = 0
     for r, t in zip(rows, toks):
         if t:  # a caption with no words (imported before they were rejected) is no reference
             out.setdefault((r["scenario_id"], str(r["track_id"])), []).append(list(t))
+        else:
+            no_words += 1
+    report["captions_no_words"] = no_words
     return out
 
 
@@ -382,6 +467,8 @@ def train(cfg: TrainConfig, resume: bool = False) -> dict[str, Any]:
     uses_lang = model.config.uses_language
     tokens = TokenSource(ds, vocab, model.config.max_tokens, bcfg.max_agents, cfg.captions) \
         if (uses_lang or cfg.vocab == "synthetic") and _has_language(ds, cfg) else None
+    if tokens is not None and rank == 0 and cfg.progress:
+        print(f"nlcap train: {tokens.summary_line()}", file=sys.stderr)
     cache = ArrayCache(ds, train_idx, bcfg, tokens)
     if cfg.val_data:
         vds = load_scenes(cfg.val_data)
@@ -410,6 +497,8 @@ def train(cfg: TrainConfig, resume: bool = False) -> dict[str, Any]:
     elif rank == 0:
         out.mkdir(parents=True, exist_ok=True)
         (out / "train_config.json").write_text(json.dumps(asdict(cfg), indent=1))
+    if tokens is not None:  # what the descriptions matched and how many were cut
+        state["language"] = tokens.report
     step_mod = model
     if world > 1:
         from torch.nn.parallel import DistributedDataParallel as DDP

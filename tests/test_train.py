@@ -260,3 +260,110 @@ def test_resume_refuses_other_settings(tiny, tmp_path):
     state = train(_cfg(tiny, tmp_path / "a", epochs=2, decoder="ours", teacher_forcing=0.25,
                        progress=False, log_every=5), resume=True)
     assert state["epoch"] == 2
+
+
+# ----------------------------------------------------------------------------- captions
+LONG = "The agent slows down gently behind the other car and then turns left at the corner."
+SHORT = "The agent stops."
+
+
+@pytest.fixture(scope="module")
+def tiny_captions(tiny, tmp_path_factory):
+    """Captions for the tiny scenes (agent a0: a long caption on even scenes, a short one on
+    odd ones), imported with 4 agents, and a natural vocabulary saved from them."""
+    from nlcap.annotation.captions import import_captions, write_captions
+    from nlcap.vocab.natural import NaturalVocabulary
+
+    d = tmp_path_factory.mktemp("tinycaps")
+    ds = load_scenes(tiny)
+    rows = [f"test-{i},a0,{LONG if i % 2 == 0 else SHORT}\n" for i in range(48)]
+    (d / "c.csv").write_text("scenario_id,track_id,caption\n" + "".join(rows))
+    res = import_captions(d / "c.csv", ds)
+    assert res.accepted == 48
+    write_captions(res, d / "caps", scenes=ds)
+    NaturalVocabulary.build([LONG, SHORT], min_freq=1).save(d / "vocab")
+    return d
+
+
+def test_token_source_counts_the_descriptions_it_cuts(tiny, tiny_captions):
+    from nlcap.train import TokenSource
+    from nlcap.vocab import load_vocabulary
+    from nlcap.vocab.natural import tokenize
+
+    ds, vocab = load_scenes(tiny), load_vocabulary(tiny_captions / "vocab")
+    n_long = len(tokenize(LONG))
+    assert n_long == 16 and len(tokenize(SHORT)) == 3
+    ts = TokenSource(ds, vocab, 10, 4, str(tiny_captions / "caps"))
+    r = ts.report
+    assert (r["captions"], r["captions_matched"], r["captions_selected"]) == (48, 48, 48)
+    assert r["agents_described"] == 48 and r["scenes_described"] == 48
+    assert r["targets_truncated"] == 24 and r["target_tokens_cut"] == 24 * (n_long - 8)
+    assert r["longest_target"] == n_long and r["references_truncated"] == 24
+    assert r["slots_recomputed"] == 0 and r["scenes_fingerprint_match"] is True
+    assert "24 of 48 descriptions (50 %) cut to max_tokens - 2 = 8" in ts.summary_line()
+    assert vocab.decode(ts.ids(0)[0]) == tokenize(LONG)[:8]  # what the model is taught
+    wide = TokenSource(ds, vocab, 18, 4, str(tiny_captions / "caps"))
+    assert wide.report["targets_truncated"] == 0
+    assert vocab.decode(wide.ids(0)[0]) == tokenize(LONG)
+
+
+def test_natural_training_reports_captions_and_takes_max_tokens(tiny, tiny_captions, tmp_path,
+                                                                capsys):
+    """max_tokens is a model setting (model: {max_tokens: N}); the training log and
+    trainer_state.json say how many descriptions were matched and cut."""
+    cfg = _cfg(tiny, tmp_path / "nat", decoder="ours", epochs=1, vocab="natural",
+               captions=str(tiny_captions / "caps"), vocab_dir=str(tiny_captions / "vocab"),
+               model={"max_tokens": 18}, progress=True)
+    state = train(cfg)
+    lang = json.loads((tmp_path / "nat" / "trainer_state.json").read_text())["language"]
+    assert lang == state["language"]
+    assert lang["max_tokens"] == 18 and lang["targets_truncated"] == 0
+    assert lang["captions_matched"] == 48
+    err = capsys.readouterr().err
+    assert "48 of 48 match an agent" in err and "0 of 48 descriptions" in err
+    cfg10 = json.loads((tmp_path / "nat" / "checkpoint" / "config.json").read_text())
+    assert cfg10["max_tokens"] == 18
+    res = evaluate_run(str(tmp_path / "nat"), load_scenes(tiny), split="all",
+                       captions=str(tiny_captions / "caps"))
+    assert res["captions"]["captions_matched"] == 48 and np.isfinite(res["bleu"])
+
+
+def test_captions_of_other_scenes_are_refused(tiny, tiny_captions, tmp_path):
+    from nlcap.annotation.captions import import_captions, write_captions
+    from nlcap.train import TokenSource
+    from nlcap.vocab import load_vocabulary
+
+    (tmp_path / "c.csv").write_text("scenario_id,track_id,caption\nother-1,a0,The car stops.\n"
+                                    "test-1,a9,The car stops.\n")
+    write_captions(import_captions(tmp_path / "c.csv", None), tmp_path / "caps")
+    ds, vocab = load_scenes(tiny), load_vocabulary(tiny_captions / "vocab")
+    with pytest.raises(ValueError, match=r"none of its 2 captions matches") as e:
+        TokenSource(ds, vocab, 10, 4, str(tmp_path / "caps"))
+    assert str(tmp_path / "caps") in str(e.value) and str(tiny) in str(e.value)
+    with pytest.raises(ValueError, match="none of its 2 captions"):
+        evaluate(ds, None, split="all", captions=str(tmp_path / "caps"))
+
+
+def test_agent_slots_follow_the_models_max_agents(tiny, tmp_path):
+    """Captions imported with --max-agents 2 and trained with 4: "agent K" is the Agent#k of
+    the slot the model gives agent K (recomputed), not the plain noun of the import."""
+    from nlcap.annotation.captions import import_captions, write_captions
+    from nlcap.train import TokenSource
+    from nlcap.vocab.natural import NaturalVocabulary, agent_token
+
+    ds = load_scenes(tiny)
+    i, (sid, tracks, sel) = next((i, x) for i, x in enumerate(ds.agent_slots(4))
+                                 if len(x[2]) == 4)
+    (tmp_path / "c.csv").write_text(
+        "scenario_id,track_id,caption\n"
+        f"{sid},{tracks[sel[0]]},The agent slows down behind agent 2 and agent 3.\n")
+    res = import_captions(tmp_path / "c.csv", ds, max_agents=2)
+    write_captions(res, tmp_path / "caps", scenes=ds)
+    slots4 = [sel.index(a) for a in range(len(tracks))]
+    want = ["the", "agent", "slows", "down", "behind", agent_token(2, slots4), "and",
+            agent_token(3, slots4)]
+    assert want[5].startswith("Agent#") and want[7].startswith("Agent#")
+    ts = TokenSource(ds, NaturalVocabulary.build(["x"], min_freq=1), 20, 4, str(tmp_path / "caps"))
+    assert ts.words[i][0] == want
+    assert ts.report["slots_recomputed"] == 1 and ts.report["captions_max_agents"] == 2
+    assert "recomputed for 1 captions (imported with max_agents 2)" in ts.summary_line()
