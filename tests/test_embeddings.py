@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import time
 
 import numpy as np
@@ -127,6 +128,81 @@ def test_bad_vectors_files(tmp_path):
     one.write_text("justoneword\n")
     with pytest.raises(VectorsError, match="one.txt"):
         load_vectors(one, cache_dir=False)
+
+
+@pytest.mark.parametrize("body,message", [
+    (b"the nan 0.2 0.3\nagent 0.4 0.5 0.6\n",
+     "line 1: word 'the' (row 0) has a non-finite value (nan) in dimension 0"),
+    (b"the 0.1 0.2 0.3\nagent 0.4 0.5 inf\n",
+     "line 2: word 'agent' (row 1) has a non-finite value (inf) in dimension 2"),
+    (b"2 3\nthe 0.1 0.2 0.3\nagent 0.4 -inf 0.6\n",  # word2vec header: lines shift
+     "line 3: word 'agent' (row 1) has a non-finite value (-inf) in dimension 1"),
+    (b"the 0.1 0.2 0.3\nagent 0.4 0.5 0.6\nthe 0.7 0.8 0.9\n",
+     "line 3: duplicate word 'the' (first on line 1)"),
+    (b"the 0.1 0.2 0.3\nagent 0.4 0.5\n",
+     "line 2: word 'agent' has 2 values, expected 3 (a ragged line, or a word with a space "
+     "in it?)"),
+    (b"the 0.1 0.2 0.3\n\nagent 0.4 0.5 0.6\n", "line 2: blank line"),
+    (b"the 0.1 0.2 0.3\ncaf\xe9 0.4 0.5 0.6\n", "line 2: not UTF-8 (byte 0xe9 at 4)"),
+    (b"the 0.1 0.2 0.3\nagent 0.4 x 0.6\n", "line 2: word 'agent': value 'x' is not a number"),
+    (b"5 3\nthe 0.1 0.2 0.3\n", "line 1: the word2vec header says 5 words, the file has 1"),
+])
+def test_damaged_vectors_file_names_file_and_line(tmp_path, body, message):
+    p = tmp_path / "vec.txt"
+    p.write_bytes(body)
+    with pytest.raises(VectorsError) as e:
+        load_vectors(p, cache_dir=tmp_path / "cache")
+    assert str(e.value) == f"{p}: {message}"
+    assert not (tmp_path / "cache").exists() or not any((tmp_path / "cache").iterdir())
+
+
+def test_non_finite_value_in_an_npy_folder(tmp_path):
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    mat = np.ones((3, 4), np.float32)
+    mat[2, 1] = np.nan
+    np.save(tmp_path / "m.npy", mat)
+    pq.write_table(pa.table({"index": ["the", "agent", "car"]}), tmp_path / "w.parquet")
+    with pytest.raises(VectorsError, match=r"m\.npy: word 'car' \(row 2\) has a non-finite "
+                       r"value \(nan\) in dimension 1"):
+        load_vectors(tmp_path)
+
+
+def test_corrupt_disk_cache_is_rebuilt(tmp_path):
+    words = ["slow", "fast"]
+    vecs = np.arange(6, dtype=np.float32).reshape(2, 3)
+    g = tmp_path / "v.txt"
+    _write_glove_text(g, words, vecs)
+    cache = tmp_path / "cache"
+    load_vectors(g, cache_dir=cache)
+    (cw,) = cache.glob("*.words.json")
+    for damage in (lambda: cw.write_text('["slow", '), lambda: cw.write_text('["slow"]'),
+                   lambda: next(cache.glob("*.npy")).write_bytes(b"not npy")):
+        damage()
+        clear_cache()
+        with pytest.warns(RuntimeWarning, match="corrupt vectors cache of .*v.txt"):
+            kv = load_vectors(g, cache_dir=cache)
+        assert kv.index_to_key == words
+        np.testing.assert_allclose(np.asarray(kv.vectors), vecs, atol=1e-6)
+        assert json.loads(cw.read_text()) == words  # rewritten whole
+    clear_cache()
+
+
+def test_vocab_build_with_a_damaged_vectors_file_names_it(tmp_path, capsys):
+    from nlcap.annotation.captions import import_captions, write_captions
+    from nlcap.cli import main
+
+    (tmp_path / "c.csv").write_text("scenario_id,track_id,caption\ns1,t,the agent\n"
+                                    "s2,t,the agent\n")
+    write_captions(import_captions(tmp_path / "c.csv", None), tmp_path / "caps")
+    bad = tmp_path / "nan.txt"
+    bad.write_text("the nan 0.2 0.3\nagent 0.4 0.5 inf\n")
+    assert main(["vocab", "build", "--captions", str(tmp_path / "caps"), "--out",
+                 str(tmp_path / "v"), "--glove", str(bad)]) == 1
+    err = capsys.readouterr().err
+    assert f"{bad}: line 1: word 'the'" in err and "Traceback" not in err
+    assert not (tmp_path / "v").exists()
 
 
 def test_save_load_embeddings_and_layer(tmp_path, glove):

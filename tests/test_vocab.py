@@ -295,3 +295,11 @@ def test_cli_vocab_build_reports_the_captions_max_tokens_cuts(tmp_path, capsys):
     from nlcap.model import NlcapConfig
 
     assert NlcapConfig.for_vocabulary(NaturalVocabulary(["a"])).max_tokens == 10
+
+
+@pytest.mark.parametrize("body", [b'{"kind": "natural", "words": [', b"\xff\xfe{}", b"[1, 2]"])
+def test_corrupt_vocab_json_names_the_file(tmp_path, body):
+    (tmp_path / "vocab.json").write_bytes(body)
+    with pytest.raises(ValueError, match="not a valid vocabulary file") as e:
+        load_vocabulary(tmp_path)
+    assert str(tmp_path / "vocab.json") in str(e.value)

@@ -111,9 +111,15 @@ def load_vocabulary(directory: str | Path) -> Vocabulary:
     """Load what :meth:`Vocabulary.save` wrote (natural vocabularies register their kind)."""
     p = Path(directory) / "vocab.json"
     try:
-        d = json.loads(p.read_text())
+        d = json.loads(p.read_text(encoding="utf-8"))
     except FileNotFoundError:
         raise FileNotFoundError(f"{p}: no vocabulary here") from None
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise ValueError(f"{p}: not a valid vocabulary file ({e}); rebuild it with "
+                         "`nlcap vocab build`") from None
+    if not isinstance(d, dict):
+        raise ValueError(f"{p}: not a valid vocabulary file (a JSON {type(d).__name__}, "
+                         "expected an object)")
     kind = d.get("kind")
     if kind not in VOCAB_KINDS and isinstance(kind, str) and kind.isidentifier():
         import importlib

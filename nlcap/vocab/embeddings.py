@@ -14,8 +14,14 @@ Sources accepted by :func:`load_vectors`:
 Loads are cached in the process (keyed by the resolved path, size and modification time),
 so a second load costs nothing; text and binary files are also cached on disk as ``.npy`` +
 a JSON word list (no pickles) under ``$NLCAP_CACHE/vectors`` (default
-``~/.cache/nlcap/vectors``; ``cache_dir=False`` turns that off). The returned
-``KeyedVectors`` is shared between callers: treat it as read-only.
+``~/.cache/nlcap/vectors``; ``cache_dir=False`` turns that off). A disk cache that cannot be
+read is deleted and rebuilt from the source, with a ``RuntimeWarning`` naming it. The
+returned ``KeyedVectors`` is shared between callers: treat it as read-only.
+
+A damaged source is a :class:`VectorsError` naming the file and, for text files, the line
+(nothing is skipped): a value that is not a number, NaN or infinite (also in ``.npy``
+matrices, by row and word), a line with another number of values than the first, a blank
+line, a duplicate word, a word that is not UTF-8.
 
 :func:`embedding_matrix` gives a ``[V, D]`` float32 matrix whose row ``i`` is the vector of
 ``vocab.itos[i]``. Words without a vector are reported and initialised so:
@@ -102,6 +108,61 @@ def _make_kv(words: list[str], vectors: np.ndarray, where: Path):
     return kv
 
 
+def _check_finite(mat: np.ndarray, words: list[str], where: Path, first_line: int | None):
+    """VectorsError at the first NaN / inf (its word, row, dimension and, for text files,
+    line); chunked, so a memory-mapped matrix is not read whole into memory."""
+    for i in range(0, mat.shape[0], 65536):
+        ok = np.isfinite(np.asarray(mat[i: i + 65536]))
+        if not ok.all():
+            r, d = (int(x[0]) for x in np.nonzero(~ok))
+            row = i + r
+            at = f"line {row + first_line}: " if first_line is not None else ""
+            raise VectorsError(f"{where}: {at}word {words[row]!r} (row {row}) has a non-finite "
+                               f"value ({float(mat[row, d])}) in dimension {d}")
+
+
+def _text_lines(p: Path) -> Iterable[bytes]:
+    opener = gzip.open if p.suffix == ".gz" else open
+    with opener(p, "rb") as f:
+        yield from f
+
+
+def _find_bad_line(p: Path, header: bool) -> str | None:
+    """The first problem of a GloVe / word2vec text file, as ``line N: what`` (or None):
+    gensim's own errors name no line and some damage (a repeated word) it lets through."""
+    dim = count = None
+    seen: dict[str, int] = {}
+    n = 0
+    for n, raw in enumerate(_text_lines(p), 1):
+        try:
+            line = raw.decode("utf-8")
+        except UnicodeDecodeError as e:
+            return f"line {n}: not UTF-8 (byte 0x{raw[e.start]:02x} at {e.start + 1})"
+        if header and n == 1:
+            count, dim = (int(x) for x in line.split())
+            continue
+        parts = line.rstrip().split(" ")
+        if not line.strip():
+            return f"line {n}: blank line"
+        word, vals = parts[0], parts[1:]
+        if dim is None:
+            dim = len(vals)
+        if len(vals) != dim:
+            return (f"line {n}: word {word!r} has {len(vals)} values, expected {dim} "
+                    "(a ragged line, or a word with a space in it?)")
+        for v in vals:
+            try:
+                float(v)
+            except ValueError:
+                return f"line {n}: word {word!r}: value {v!r} is not a number"
+        if word in seen:
+            return f"line {n}: duplicate word {word!r} (first on line {seen[word]})"
+        seen[word] = n
+    if count is not None and count != n - 1:
+        return f"line 1: the word2vec header says {count} words, the file has {n - 1}"
+    return None
+
+
 def _load_npy_dir(d: Path):
     import pyarrow.parquet as pq
 
@@ -117,7 +178,10 @@ def _load_npy_dir(d: Path):
         raise VectorsError(f"{parqs[0]}: column {col!r} must hold strings (found nulls)")
     if mat.dtype != np.float32:
         mat = np.asarray(mat, np.float32)
-    return _make_kv(words, mat, d)
+    kv = _make_kv(words, mat, d)
+    if mat.ndim == 2:
+        _check_finite(mat, words, npys[0], None)
+    return kv
 
 
 def _first_line(p: Path) -> str:
@@ -134,7 +198,19 @@ def _load_text_or_bin(p: Path, cache: Path | None):
     if cache is not None:
         cm, cw = cache / f"{key}.npy", cache / f"{key}.words.json"
         if cm.is_file() and cw.is_file():
-            return _make_kv(json.loads(cw.read_text()), np.load(cm, mmap_mode="r"), p)
+            try:
+                words = json.loads(cw.read_text(encoding="utf-8"))
+                if not isinstance(words, list) or not all(isinstance(w, str) for w in words):
+                    raise ValueError("the word list is not a list of strings")
+                return _make_kv(words, np.load(cm, mmap_mode="r", allow_pickle=False), p)
+            except (OSError, ValueError, EOFError) as e:  # JSONDecodeError, VectorsError too
+                import warnings
+
+                warnings.warn(f"{cw.parent}/{key}.*: corrupt vectors cache of {p} ({e}); "
+                              "deleted, rebuilding it from the source", RuntimeWarning,
+                              stacklevel=3)
+                cm.unlink(missing_ok=True)
+                cw.unlink(missing_ok=True)
     binary = p.suffix == ".bin"
     header = False
     if not binary:
@@ -144,11 +220,20 @@ def _load_text_or_bin(p: Path, cache: Path | None):
             raise VectorsError(f"{p}: line 1 is not 'word v1 ... vD' nor a word2vec header")
     try:
         kv = KeyedVectors.load_word2vec_format(str(p), binary=binary, no_header=not header
-                                               and not binary, unicode_errors="replace")
+                                               and not binary, unicode_errors="strict")
     except (ValueError, EOFError, UnicodeDecodeError) as e:
-        raise VectorsError(f"{p}: not a GloVe/word2vec vectors file ({e})") from e
+        bad = None if binary else _find_bad_line(p, header)
+        if bad is not None:
+            raise VectorsError(f"{p}: {bad}") from e
+        what = "a word is not UTF-8" if isinstance(e, UnicodeDecodeError) else \
+            "not a GloVe/word2vec vectors file"
+        raise VectorsError(f"{p}: {what} ({e})") from e
     words = list(kv.index_to_key)
+    if any(w is None for w in words):  # gensim keeps a repeated word's first row, and a hole
+        bad = None if binary else _find_bad_line(p, header)
+        raise VectorsError(f"{p}: {bad or 'duplicate words'}")
     mat = np.ascontiguousarray(kv.vectors, np.float32)
+    _check_finite(mat, words, p, None if binary else 1 + header)
     if cache is not None:
         cache.mkdir(parents=True, exist_ok=True)
         tmp_m, tmp_w = cache / f".{key}.{os.getpid()}.npy", cache / f".{key}.{os.getpid()}.json"
