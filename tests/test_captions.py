@@ -345,6 +345,38 @@ def test_bddx_crafted(tmp_path):
     assert res.records[0]["split"] == "train" and res.records[0]["start_time"] == 0.0
 
 
+def _bddx_csv(folder):
+    cols = ["Input.Video"] + [f"Answer.1{f}" for f in ("start", "end", "action", "justification")]
+    with open(folder / "BDD-X-Annotations_v1.csv", "w", newline="") as f:
+        csv.writer(f).writerows([cols, ["http://x/v1.mov", "0", "5", "The car slows", "."],
+                                 ["http://x/v2.mov", "0", "4", "The car stops", "."]])
+
+
+def test_bddx_split_lists_all_or_none(tmp_path, capsys):
+    _bddx_csv(tmp_path)
+    (tmp_path / "train.txt").write_text("1_v1\n")
+    (tmp_path / "val.txt").write_text("2_v2\n")
+    with pytest.raises(CaptionError, match=r"split list\(s\) test.txt missing \(found "
+                       r"train.txt, val.txt\)") as e:
+        import_bddx(tmp_path)
+    assert str(tmp_path) in str(e.value)
+    args = ["captions", "import", str(tmp_path), "--format", "bddx", "--out"]
+    assert main(args + [str(tmp_path / "o")]) == 1
+    err = capsys.readouterr().err
+    assert "test.txt missing" in err and "Traceback" not in err
+    (tmp_path / "test.txt").write_bytes(b"3_v3\n4_caf\xff\n")
+    with pytest.raises(CaptionError, match=r"test.txt: line 2: not UTF-8 \(byte 0xff\)"):
+        import_bddx(tmp_path)
+    (tmp_path / "test.txt").write_text("")
+    res = import_bddx(tmp_path)
+    assert [r["split"] for r in res.records] == ["train", "val"]
+    assert res.summary()["split_lists"] is True
+    for f in ("train.txt", "val.txt", "test.txt"):
+        (tmp_path / f).unlink()
+    assert main(args + [str(tmp_path / "o")]) == 0
+    assert "no train/val/test.txt split lists" in capsys.readouterr().out
+
+
 def test_bddx_real_and_cli(tmp_path, capsys):
     folder = REAL / "bdd_x"
     if not folder.exists():

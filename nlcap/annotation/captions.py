@@ -413,7 +413,8 @@ def import_bddx(path: str | os.PathLike, *, max_chars: int = MAX_CHARS) -> Impor
     """The BDD-X textual explanations (Kim et al., ECCV 2018) as captions, without scenes.
 
     ``path``: the BDD-X folder (``BDD-X-Annotations_v1.csv`` and the ``train.txt`` /
-    ``val.txt`` / ``test.txt`` lists of ``<n>_<video id>``) or the CSV itself. Each filled
+    ``val.txt`` / ``test.txt`` lists of ``<n>_<video id>``, all three or none; UTF-8) or the
+    CSV itself. Each filled
     answer slot ``k`` of a video row is one record: caption = action + " " + justification
     (e.g. "The car slows down because the light turned red."), ``scenario_id`` = the video
     id, ``track_id`` = ``ego``, ``start_time`` / ``end_time`` = the answer's seconds in the
@@ -427,10 +428,22 @@ def import_bddx(path: str | os.PathLike, *, max_chars: int = MAX_CHARS) -> Impor
     text = _read_text(csv_path)
     lists = {s: folder / f"{s}.txt" for s in SPLITS}
     split_of: dict[str, str] | None = None
-    if all(f.is_file() for f in lists.values()):
+    found = [f.name for f in lists.values() if f.is_file()]
+    if found and len(found) < len(lists):
+        missing = [f.name for f in lists.values() if not f.is_file()]
+        raise CaptionError(f"{folder}: split list(s) {', '.join(missing)} missing (found "
+                           f"{', '.join(found)}); give all three, or none for the hash split")
+    if found:
         split_of = {}
         for s, f in lists.items():
-            for ln in f.read_text(encoding="utf-8").split():
+            data = f.read_bytes()
+            try:
+                names = data.decode("utf-8").split()
+            except UnicodeDecodeError as e:
+                line = data.count(b"\n", 0, e.start) + 1
+                raise CaptionError(f"{f}: line {line}: not UTF-8 (byte "
+                                   f"0x{data[e.start]:02x})") from None
+            for ln in names:
                 split_of[ln.split("_", 1)[-1]] = s
     res = ImportResult(source_file=csv_path.name, format="bddx")
     recs = iter_records(text)

@@ -154,6 +154,9 @@ def cmd_import(a) -> int:
                      "pass --report FILE for the rejected rows; first ones:")
         if not report:
             lines += [f"  line {r.line}: {r.reason}: {r.detail}" for r in res.rejections[:5]]
+    if out.get("split_lists") is False:
+        lines.append("no train/val/test.txt split lists beside the BDD-X CSV: videos split by "
+                     "a hash of the video id")
     if out.get("split_mismatch"):
         shown = ", ".join(map(str, out["split_mismatch_lines"][:5]))
         lines.append(f"{out['split_mismatch']} captions declare a split other than their "
