@@ -68,7 +68,12 @@ def test_example_file_all_accepted(scenes):
     veh0 = [r for r in res.records if (r["scenario_id"], r["track_id"]) == ("example-0001", "veh0")]
     assert len(veh0) == 3
     assert res.summary()["machine_written"] == 1
-    assert res.summary()["splits"] == {"train": 14, "val": 3, "test": 4}
+    # a caption is in its scene's split (the one training uses): the three marked val
+    # (lines 11, 12, 21) are on scenes that hash to train, and are counted
+    assert res.summary()["splits"] == {"train": 17, "test": 4}
+    assert res.summary()["split_mismatch"] == 3
+    assert res.summary()["split_mismatch_lines"] == [11, 12, 21]
+    assert all(r["split"] == default_split(r["scenario_id"]) for r in res.records)
     for r in res.records:
         scene = scenes[scenes.index_of(r["scenario_id"])]
         sel = select_agents(scene, 4)
@@ -109,6 +114,9 @@ def test_bad_example_every_reason_with_lines(scenes):
     ("bad time", "example-0001,veh0,The agent stops.,a,soon,3,train\n", 2),
     ("bad time", "example-0001,veh0,The agent stops.,a,-1,3,train\n", 2),
     ("bad time", "example-0001,veh0,The agent stops.,a,2,1,train\n", 2),
+    ("no words", "example-0001,veh0,...!!!,a,,,train\n", 2),
+    ("no words", 'example-0001,veh0,"-- ,,, ??",a,,,train\n', 2),
+    ("no words", "example-0001,veh0,\u200b\u00ad\ufeff,a,,,train\n", 2),
 ])
 def test_each_rejection_reason(tmp_path, scenes, reason, body, line):
     res = import_captions(_csv(tmp_path, body), scenes)
@@ -116,6 +124,37 @@ def test_each_rejection_reason(tmp_path, scenes, reason, body, line):
     assert res.reasons == {reason: 1}, [(r.reason, r.detail) for r in res.rejections]
     assert res.rejections[0].line == line
     assert reason in REASONS
+
+
+def test_caption_without_words_is_rejected_and_not_a_reference(tmp_path, scenes):
+    """A caption that tokenizes to nothing is rejected `no words` with its line; the agent's
+    next caption is its reference (it used to count as undescribed)."""
+    body = ("example-0001,veh0,...,a,,,train\n"
+            "example-0001,veh0,The agent stops.,a,,,train\n"
+            "example-0001,veh1,\u200b,a,,,train\n")
+    res = import_captions(_csv(tmp_path, body), scenes)
+    _check_reconciled(res)
+    assert res.reasons == {"no words": 2} and res.accepted == 1
+    assert [(r.line, r.reason) for r in res.rejections] == [(2, "no words"), (4, "no words")]
+    assert "no letter or digit" in res.rejections[0].detail
+
+
+def test_token_source_skips_a_stored_caption_without_words(tmp_path, scenes):
+    """A captions dataset written before `no words` existed may hold such a caption: the
+    agent's next caption is its training target, and the empty one is no BLEU reference."""
+    from nlcap.train import TokenSource
+    from nlcap.vocab.natural import NaturalVocabulary
+
+    body = ("example-0001,veh0,placeholder,a,,,train\n"
+            "example-0001,veh0,The agent stops.,a,,,train\n")
+    res = import_captions(_csv(tmp_path, body), scenes)
+    res.records[0]["caption"] = "..."  # as an older import accepted it
+    write_captions(res, tmp_path / "caps", scenes=scenes)
+    ts = TokenSource(scenes, NaturalVocabulary.build(["the agent stops"], min_freq=1), 10, 4,
+                     str(tmp_path / "caps"))
+    i = scenes.index_of("example-0001")
+    assert ts.words[i][0] == ["the", "agent", "stops"]
+    assert ts.all_refs[i][0] == [["the", "agent", "stops"]]
 
 
 def test_multiline_record_lines_and_next_record(tmp_path, scenes):
@@ -189,7 +228,10 @@ def test_write_load_and_tokens_by_scene(tmp_path, scenes):
     rows = list(caps)
     assert rows[0]["caption"] == res.records[0]["caption"]
     assert rows[0]["agent_slots"] == res.records[0]["agent_slots"]
-    assert len(caps.texts(("train",))) == 14
+    assert len(caps.texts(("train",))) == 17 and len(caps.texts(["val"])) == 0
+    assert len(caps.texts(["test", "testing"])) == 4
+    with pytest.raises(ValueError, match="unknown split"):
+        caps.texts(["tset"])
     from nlcap.vocab.natural import NaturalVocabulary
 
     vocab = NaturalVocabulary.build(caps.texts(None), min_freq=1)
@@ -225,6 +267,42 @@ def test_cli_import_json_and_report(tmp_path, scenes_dir, capsys):
         rows = list(csv.DictReader(f))
     assert len(rows) == 12 and rows[0]["line"] == "3" and rows[0]["reason"] == "empty"
     assert load_captions(tmp_path / "caps").summary["rejected"] == 12
+
+
+def test_scene_split_is_authoritative_for_vocab_build(tmp_path, scenes_dir, scenes, capsys):
+    """`vocab build --splits` takes a scene-joined caption in its scene's split (the one
+    training uses), also from a captions dataset that stored the CSV's split; the import
+    reports the disagreements; an unknown split name is an error."""
+    caps = tmp_path / "caps"
+    assert main(["captions", "import", str(EXAMPLES / "captions_example.csv"), "--scenes",
+                 str(scenes_dir), "--out", str(caps)]) == 0
+    out = capsys.readouterr().out
+    assert "3 captions declare a split other than their scene's (lines 11, 12, 21)" in out
+    # as an older import stored it: the CSV's split
+    res = import_captions(EXAMPLES / "captions_example.csv", scenes)
+    with open(EXAMPLES / "captions_example.csv", newline="") as f:
+        declared = [row[6] for row in csv.reader(f)]  # one line per record in this file
+    for r in res.records:
+        r["split"] = declared[r["line"] - 1]
+    assert sum(r["split"] == "val" for r in res.records) == 3
+    write_captions(res, tmp_path / "old", scenes=scenes)
+    for d in (caps, tmp_path / "old"):
+        assert len(load_captions(d).texts(["train"])) == 17
+        v = tmp_path / f"v_{d.name}"
+        assert main(["vocab", "build", "--captions", str(d), "--out", str(v), "--glove", "none",
+                     "--min-freq", "1", "--json"]) == 0
+        assert json.loads(capsys.readouterr().out)["captions"] == 17
+        # no scene of the example hashes to val: the val-marked captions are not val
+        assert main(["vocab", "build", "--captions", str(d), "--out", str(v) + "val",
+                     "--glove", "none", "--splits", "val"]) == 1
+        assert "no captions in split" in capsys.readouterr().err
+    assert main(["vocab", "build", "--captions", str(caps), "--out", str(tmp_path / "w"),
+                 "--glove", "none", "--splits", "train,tset"]) == 2
+    err = capsys.readouterr().err
+    assert "tset" in err and "unknown split" in err and not (tmp_path / "w").exists()
+    assert main(["vocab", "build", "--captions", str(caps), "--out", str(tmp_path / "w"),
+                 "--glove", "none", "--splits", "training,dev", "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["splits"] == ["train", "val"]
 
 
 def test_cli_import_errors(tmp_path, scenes_dir, capsys):
@@ -265,6 +343,38 @@ def test_bddx_crafted(tmp_path):
         "The car slows because the light is red.", "The car stops", "The car turns"]
     assert res.reasons == {"no split": 1, "bad time": 1, "duplicate": 1}
     assert res.records[0]["split"] == "train" and res.records[0]["start_time"] == 0.0
+
+
+def _bddx_csv(folder):
+    cols = ["Input.Video"] + [f"Answer.1{f}" for f in ("start", "end", "action", "justification")]
+    with open(folder / "BDD-X-Annotations_v1.csv", "w", newline="") as f:
+        csv.writer(f).writerows([cols, ["http://x/v1.mov", "0", "5", "The car slows", "."],
+                                 ["http://x/v2.mov", "0", "4", "The car stops", "."]])
+
+
+def test_bddx_split_lists_all_or_none(tmp_path, capsys):
+    _bddx_csv(tmp_path)
+    (tmp_path / "train.txt").write_text("1_v1\n")
+    (tmp_path / "val.txt").write_text("2_v2\n")
+    with pytest.raises(CaptionError, match=r"split list\(s\) test.txt missing \(found "
+                       r"train.txt, val.txt\)") as e:
+        import_bddx(tmp_path)
+    assert str(tmp_path) in str(e.value)
+    args = ["captions", "import", str(tmp_path), "--format", "bddx", "--out"]
+    assert main(args + [str(tmp_path / "o")]) == 1
+    err = capsys.readouterr().err
+    assert "test.txt missing" in err and "Traceback" not in err
+    (tmp_path / "test.txt").write_bytes(b"3_v3\n4_caf\xff\n")
+    with pytest.raises(CaptionError, match=r"test.txt: line 2: not UTF-8 \(byte 0xff\)"):
+        import_bddx(tmp_path)
+    (tmp_path / "test.txt").write_text("")
+    res = import_bddx(tmp_path)
+    assert [r["split"] for r in res.records] == ["train", "val"]
+    assert res.summary()["split_lists"] is True
+    for f in ("train.txt", "val.txt", "test.txt"):
+        (tmp_path / f).unlink()
+    assert main(args + [str(tmp_path / "o")]) == 0
+    assert "no train/val/test.txt split lists" in capsys.readouterr().out
 
 
 def test_bddx_real_and_cli(tmp_path, capsys):

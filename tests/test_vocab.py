@@ -35,6 +35,11 @@ REAL = ROOT.parent / "shared" / "data" / "real"
     ("stops (left/right)", ["stops", "left", "right"]),
     ("stays 3 meters behind car 2", ["stays", "3", "meters", "behind", "Agent#2"]),
     ("the car 3 m ahead", ["the", "car", "3", "m", "ahead"]),
+    # abbreviations of single letters stay one token, periods kept, as GloVe has them;
+    # no other token keeps a period
+    ("U.S. road, i.e. here", ["u.s.", "road", "i.e.", "here"]),
+    ("e.g. at 5 p.m. in lane b.", ["e.g.", "at", "5", "p.m.", "in", "lane", "b"]),
+    ("lane a.then the u.s.army", ["lane", "a", "then", "the", "u.s.", "army"]),
 ])
 def test_normalisation(text, tokens):
     assert tokenize(text) == tokens
@@ -204,3 +209,97 @@ def test_bddx_vocabulary_and_glove_coverage():
     assert len(toks) > 26000
     assert cov["coverage"] >= 0.97
     assert 500 < v.size < cov["types"] + 8
+
+
+def _old_vocabulary_init(self, words):
+    """Vocabulary.__init__ as it was before the Counter (quadratic ``words.count``)."""
+    words = list(words)
+    dup = {w for w in words if words.count(w) > 1}
+    if dup:
+        raise ValueError(f"duplicate vocabulary words: {sorted(dup)}")
+    clash = set(words) & set(SPECIALS)
+    if clash:
+        raise ValueError(f"vocabulary words clash with specials: {sorted(clash)}")
+    self.itos = list(SPECIALS) + words
+    self.stoi = {w: i for i, w in enumerate(self.itos)}
+
+
+def test_vocabulary_init_same_output_as_the_quadratic_one(tmp_path, monkeypatch):
+    import time
+
+    from nlcap.vocab.base import Vocabulary
+
+    counts = Counter({"the": 9, "agent": 7, "slows": 3, "down": 3, "zebra": 2, "left": 2,
+                      "caf\u00e9": 2, "rare": 1})
+    new = NaturalVocabulary.from_counts(counts, min_freq=1)
+    new.save(tmp_path / "new")
+    bad = ["b", "a", "b", "c", "a"]
+    with pytest.raises(ValueError) as e_new:
+        Vocabulary(bad)
+    with monkeypatch.context() as m:
+        m.setattr(Vocabulary, "__init__", _old_vocabulary_init)
+        old = NaturalVocabulary.from_counts(counts, min_freq=1)
+        old.save(tmp_path / "old")
+        with pytest.raises(ValueError) as e_old:
+            Vocabulary(bad)
+    assert str(e_new.value) == str(e_old.value) == "duplicate vocabulary words: ['a', 'b']"
+    assert new.itos == old.itos and new.stoi == old.stoi
+    for f in ("vocab.json", "tokenizer.json", "tokenizer_config.json"):
+        assert (tmp_path / "new" / f).read_bytes() == (tmp_path / "old" / f).read_bytes(), f
+    # linear: 60k words take milliseconds (the quadratic check took about half a minute)
+    words = [f"w{i}" for i in range(60_000)]
+    t = time.perf_counter()
+    v = NaturalVocabulary(words)
+    assert time.perf_counter() - t < 5.0 and v.size == 60_000 + len(SPECIALS) + 4
+
+
+def test_invisible_characters_are_dropped_and_has_words_matches_tokenize():
+    from nlcap.vocab.natural import has_words
+
+    assert tokenize("slo\u00adwly") == ["slowly"]
+    assert tokenize("the a\u200bgent\ufeff stops") == ["the", "agent", "stops"]
+    assert tokenize("\u200b\u00ad") == [] and tokenize("...!!!") == []
+    texts = ["...", "-- ,,, ??", "\u200b", "\u00ad\ufeff", "x", "1", "agent 2", "ego agent",
+             "The agent stops.", "\u2014", "\u00e9", "_", "#", "___a", "\u0663"]
+    assert [has_words(t) for t in texts] == [bool(tokenize(t)) for t in texts]
+    assert [has_words(t) for t in texts[:4]] == [False] * 4
+
+
+def test_abbreviations_are_glove_tokens():
+    from nlcap.vocab.embeddings import load_vectors
+
+    kv = load_vectors()
+    toks = tokenize("The U.S. car, e.g. at 9 a.m., stops in lane b.")
+    assert toks == ["the", "u.s.", "car", "e.g.", "at", "9", "a.m.", "stops", "in", "lane", "b"]
+    assert all(t in kv.key_to_index for t in toks)
+    assert not any(t.endswith(".") for t in tokenize("the car in lane b. stops. mr. x"))
+
+
+def test_cli_vocab_build_reports_the_captions_max_tokens_cuts(tmp_path, capsys):
+    long = "The agent slows down gently behind the other car and then turns left."  # 13
+    rows = [(f"s{i}", long, "train") for i in range(3)] + \
+        [(f"t{i}", "The agent stops.", "train") for i in range(5)]
+    caps = _captions_dir(tmp_path, rows)
+    args = ["vocab", "build", "--captions", str(caps), "--glove", "none", "--min-freq", "1"]
+    assert main(args + ["--out", str(tmp_path / "v"), "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["max_tokens"] == 10 and out["captions_over_max_tokens"] == 3
+    assert out["share_over_max_tokens"] == 3 / 8
+    assert out["tokens_per_caption"] == {"mean": 6.75, "median": 3, "p90": 13, "max": 13}
+    assert json.loads((tmp_path / "v" / "build.json").read_text())["captions_over_max_tokens"] == 3
+    assert main(args + ["--out", str(tmp_path / "w"), "--max-tokens", "15"]) == 0
+    text = capsys.readouterr().out
+    assert "0 of 8 captions (0.0 %) have more than max_tokens - 2 = 13 words" in text
+    assert main(args + ["--out", str(tmp_path / "x"), "--max-tokens", "2"]) == 2
+    # the model's default is the report's default
+    from nlcap.model import NlcapConfig
+
+    assert NlcapConfig.for_vocabulary(NaturalVocabulary(["a"])).max_tokens == 10
+
+
+@pytest.mark.parametrize("body", [b'{"kind": "natural", "words": [', b"\xff\xfe{}", b"[1, 2]"])
+def test_corrupt_vocab_json_names_the_file(tmp_path, body):
+    (tmp_path / "vocab.json").write_bytes(body)
+    with pytest.raises(ValueError, match="not a valid vocabulary file") as e:
+        load_vocabulary(tmp_path)
+    assert str(tmp_path / "vocab.json") in str(e.value)

@@ -19,6 +19,9 @@ Rejection reasons, checked in this order (:data:`REASONS`):
 ``control characters`` a control character (tab, line break, U+0000-U+001F, U+007F-U+009F,
                       U+2028/2029) in an id or the caption
 ``too long``          a caption over ``max_chars`` characters (default 300)
+``no words``          a caption with no letter or digit once normalised (only punctuation,
+                      symbols, or invisible characters such as U+200B): it tokenizes to
+                      nothing (:func:`nlcap.vocab.natural.has_words`)
 ``bad split``         ``split`` other than train / val / test (aliases: validation, dev)
 ``bad time``          ``start_time`` / ``end_time`` not a number >= 0, or start > end
 ``unknown scenario``  no scene with this ``scenario_id`` in the scene dataset
@@ -45,7 +48,12 @@ caption            str       the caption (NFC, surrounding spaces stripped)
 annotator          str       "" if not given; ``machine:...`` marks machine-written captions
 start_time         f64/null  seconds after t = 0 that the caption starts to describe
 end_time           f64/null  ... and ends
-split              str       train / val / test (from the CSV, else :func:`default_split`)
+split              str       train / val / test. With a scene join: the scene's split,
+                             :func:`default_split` of the scenario id, the one training and
+                             evaluation use (a CSV ``split`` that disagrees is kept out and
+                             counted: ``split_mismatch`` in ``captions.json``); without one
+                             (BDD-X, no scenes): from the CSV or the lists, else
+                             :func:`default_split`
 line               int32     first line of the record in the source file
 source_file        str       source file name
 machine_written    bool      ``annotator`` starts with ``machine:``
@@ -71,6 +79,7 @@ from pathlib import Path
 from typing import Any, Iterable, Iterator, Sequence
 
 from ..data import gc_paused
+from ..vocab.natural import has_words
 
 REQUIRED_COLUMNS = ("scenario_id", "track_id", "caption")
 OPTIONAL_COLUMNS = ("annotator", "start_time", "end_time", "split")
@@ -81,11 +90,13 @@ MAX_CHARS = 300
 MACHINE_PREFIX = "machine:"
 FORMAT_VERSION = 1
 SUMMARY_FILE = "captions.json"
+NO_WORDS = ("no letter or digit after normalisation (only punctuation, symbols or "
+            "invisible characters)")
 REPORT_COLUMNS = ("line", "end_line", "reason", "detail", "scenario_id", "track_id", "caption")
 
 REASONS = (
     "malformed CSV", "not UTF-8", "too few fields", "too many fields", "empty",
-    "control characters", "too long", "bad split", "bad time", "unknown scenario",
+    "control characters", "too long", "no words", "bad split", "bad time", "unknown scenario",
     "unknown track", "duplicate", "no split",
 )
 
@@ -281,6 +292,7 @@ def import_captions(csv_path: str | os.PathLike, scenes=None, *, max_chars: int 
     res.ignored_columns = [n for n in names if n not in REQUIRED_COLUMNS + OPTIONAL_COLUMNS]
     col = {n: i for i, n in enumerate(names)}
     seen: dict[tuple[str, str, str], int] = {}
+    mismatch: list[int] = []  # lines whose CSV split is not their scene's
 
     for first, last, row, err in records:
         def reject(reason: str, detail: str, sid: str = "", tid: str = "", cap: str = "") -> None:
@@ -328,6 +340,9 @@ def import_captions(csv_path: str | os.PathLike, scenes=None, *, max_chars: int 
         if len(cap) > max_chars:
             reject("too long", f"{len(cap)} characters > {max_chars}", sid, tid, cap)
             continue
+        if not has_words(cap):
+            reject("no words", NO_WORDS, sid, tid, cap)
+            continue
         split_raw = get("split").strip()
         if split_raw:
             split = SPLIT_ALIASES.get(split_raw.lower())
@@ -336,7 +351,7 @@ def import_captions(csv_path: str | os.PathLike, scenes=None, *, max_chars: int 
                        sid, tid, cap)
                 continue
         else:
-            split = default_split(sid)
+            split = None
         try:
             t0, t1 = _parse_time(get("start_time")), _parse_time(get("end_time"))
         except ValueError:
@@ -365,6 +380,14 @@ def import_captions(csv_path: str | os.PathLike, scenes=None, *, max_chars: int 
             reject("duplicate", f"same caption as line {seen[key]}", sid, tid, cap)
             continue
         seen[key] = first
+        if index is not None:
+            # the scene's split is authoritative (training and evaluation split scenes by it)
+            scene_split = default_split(sid)
+            if split is not None and split != scene_split:
+                mismatch.append(first)
+            split = scene_split
+        elif split is None:
+            split = default_split(sid)
         annotator = get("annotator").strip()
         res.records.append({
             "scenario_id": sid, "track_id": tid, "agent_index": agent_index, "slot": slot,
@@ -376,6 +399,8 @@ def import_captions(csv_path: str | os.PathLike, scenes=None, *, max_chars: int 
         res.extra["unselected"] = sum(1 for r in res.records if r["slot"] < 0)
         res.extra["scenes_with_captions"] = len({r["scenario_id"] for r in res.records})
         res.extra["max_agents"] = max_agents
+        res.extra["split_mismatch"] = len(mismatch)
+        res.extra["split_mismatch_lines"] = mismatch[:20]
     return res
 
 
@@ -388,7 +413,8 @@ def import_bddx(path: str | os.PathLike, *, max_chars: int = MAX_CHARS) -> Impor
     """The BDD-X textual explanations (Kim et al., ECCV 2018) as captions, without scenes.
 
     ``path``: the BDD-X folder (``BDD-X-Annotations_v1.csv`` and the ``train.txt`` /
-    ``val.txt`` / ``test.txt`` lists of ``<n>_<video id>``) or the CSV itself. Each filled
+    ``val.txt`` / ``test.txt`` lists of ``<n>_<video id>``, all three or none; UTF-8) or the
+    CSV itself. Each filled
     answer slot ``k`` of a video row is one record: caption = action + " " + justification
     (e.g. "The car slows down because the light turned red."), ``scenario_id`` = the video
     id, ``track_id`` = ``ego``, ``start_time`` / ``end_time`` = the answer's seconds in the
@@ -402,10 +428,22 @@ def import_bddx(path: str | os.PathLike, *, max_chars: int = MAX_CHARS) -> Impor
     text = _read_text(csv_path)
     lists = {s: folder / f"{s}.txt" for s in SPLITS}
     split_of: dict[str, str] | None = None
-    if all(f.is_file() for f in lists.values()):
+    found = [f.name for f in lists.values() if f.is_file()]
+    if found and len(found) < len(lists):
+        missing = [f.name for f in lists.values() if not f.is_file()]
+        raise CaptionError(f"{folder}: split list(s) {', '.join(missing)} missing (found "
+                           f"{', '.join(found)}); give all three, or none for the hash split")
+    if found:
         split_of = {}
         for s, f in lists.items():
-            for ln in f.read_text(encoding="utf-8").split():
+            data = f.read_bytes()
+            try:
+                names = data.decode("utf-8").split()
+            except UnicodeDecodeError as e:
+                line = data.count(b"\n", 0, e.start) + 1
+                raise CaptionError(f"{f}: line {line}: not UTF-8 (byte "
+                                   f"0x{data[e.start]:02x})") from None
+            for ln in names:
                 split_of[ln.split("_", 1)[-1]] = s
     res = ImportResult(source_file=csv_path.name, format="bddx")
     recs = iter_records(text)
@@ -464,6 +502,9 @@ def import_bddx(path: str | os.PathLike, *, max_chars: int = MAX_CHARS) -> Impor
                 continue
             if len(cap) > max_chars:
                 reject("too long", f"{len(cap)} characters > {max_chars}")
+                continue
+            if not has_words(cap):
+                reject("no words", NO_WORDS)
                 continue
             try:
                 t0, t1 = _parse_time(t0s), _parse_time(t1s)
@@ -595,10 +636,37 @@ class CaptionSet:
                 yield {k: batch[k][i] for k in keys}
 
     def texts(self, splits: Sequence[str] | None = ("train",)) -> list[tuple[str, list | None]]:
-        """``(caption, agent_slots)`` of the captions in ``splits`` (None: all)."""
-        cap, slots, split = self.hf["caption"], self.hf["agent_slots"], self.hf["split"]
-        want = None if splits is None else set(splits)
-        return [(c, s) for c, s, sp in zip(cap, slots, split) if want is None or sp in want]
+        """``(caption, agent_slots)`` of the captions in ``splits`` (None: all), by
+        :func:`caption_split` (a scene-joined caption is in its scene's split)."""
+        if splits is None:
+            return list(zip(self.hf["caption"], self.hf["agent_slots"]))
+        want = set(check_splits(splits))
+        cols = (self.hf[k] for k in ("caption", "agent_slots", "split", "scenario_id"))
+        return [(c, s) for c, s, sp, sid in zip(*cols)
+                if caption_split(sp, sid, s) in want]
+
+
+def caption_split(split: str, scenario_id: str, agent_slots) -> str:
+    """The split a stored caption belongs to: its scene's (:func:`default_split`, as in
+    training) when it was joined to a scene (``agent_slots`` not null), else its own
+    ``split``. Captions datasets written before the scene's split was stored may hold the
+    CSV's split for joined rows: this gives the scene's all the same."""
+    return default_split(scenario_id) if agent_slots is not None else split
+
+
+def check_splits(splits: Iterable[str]) -> list[str]:
+    """Split names (aliases allowed, see :data:`SPLIT_ALIASES`) as train / val / test;
+    ``ValueError`` naming any unknown one."""
+    out, bad = [], []
+    for s in splits:
+        c = SPLIT_ALIASES.get(str(s).strip().lower())
+        if c is None:
+            bad.append(s)
+        elif c not in out:
+            out.append(c)
+    if bad:
+        raise ValueError(f"unknown split(s) {bad}: choose from {list(SPLITS)}")
+    return out
 
 
 def load_captions(path: str | os.PathLike) -> CaptionSet:
@@ -613,7 +681,9 @@ def tokens_by_scene(captions: CaptionSet | Iterable[dict[str, Any]], vocab, max_
     ``vocab`` is a :class:`~nlcap.vocab.natural.NaturalVocabulary`."""
     from ..vocab.natural import tokenize_many
 
-    rows = [r for r in captions if r["slot"] >= 0 and (splits is None or r["split"] in splits)]
+    want = None if splits is None else set(check_splits(splits))
+    rows = [r for r in captions if r["slot"] >= 0 and (
+        want is None or caption_split(r["split"], r["scenario_id"], r["agent_slots"]) in want)]
     toks = tokenize_many([r["caption"] for r in rows], [r["agent_slots"] for r in rows])
     out: dict[str, list[tuple[int, list[int]]]] = {}
     for r, t in zip(rows, toks):

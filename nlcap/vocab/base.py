@@ -8,6 +8,7 @@ an agent without a description is all ``<pad>``.
 from __future__ import annotations
 
 import json
+from collections import Counter
 from pathlib import Path
 from typing import Sequence
 
@@ -29,7 +30,8 @@ class Vocabulary:
 
     def __init__(self, words: Sequence[str]):
         words = list(words)
-        dup = {w for w in words if words.count(w) > 1}
+        # one pass (a ``words.count`` per word was quadratic: minutes for 100k words)
+        dup = [w for w, n in Counter(words).items() if n > 1]
         if dup:
             raise ValueError(f"duplicate vocabulary words: {sorted(dup)}")
         clash = set(words) & set(SPECIALS)
@@ -109,9 +111,15 @@ def load_vocabulary(directory: str | Path) -> Vocabulary:
     """Load what :meth:`Vocabulary.save` wrote (natural vocabularies register their kind)."""
     p = Path(directory) / "vocab.json"
     try:
-        d = json.loads(p.read_text())
+        d = json.loads(p.read_text(encoding="utf-8"))
     except FileNotFoundError:
         raise FileNotFoundError(f"{p}: no vocabulary here") from None
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise ValueError(f"{p}: not a valid vocabulary file ({e}); rebuild it with "
+                         "`nlcap vocab build`") from None
+    if not isinstance(d, dict):
+        raise ValueError(f"{p}: not a valid vocabulary file (a JSON {type(d).__name__}, "
+                         "expected an object)")
     kind = d.get("kind")
     if kind not in VOCAB_KINDS and isinstance(kind, str) and kind.isidentifier():
         import importlib
