@@ -85,12 +85,12 @@ def test_example_file_all_accepted(scenes):
 def test_bad_example_every_reason_with_lines(scenes):
     res = import_captions(EXAMPLES / "captions_bad.csv", scenes)
     _check_reconciled(res)
-    assert res.rows == 14 and res.accepted == 2
+    assert res.rows == 15 and res.accepted == 2
     got = {r.line: r.reason for r in res.rejections}
     assert got == {3: "empty", 4: "unknown scenario", 5: "unknown track", 6: "not UTF-8",
                    7: "control characters", 8: "too long", 9: "too few fields",
                    10: "duplicate", 11: "too many fields", 12: "bad split", 13: "bad time",
-                   14: "empty"}
+                   14: "empty", 16: "no words"}
     assert [r["line"] for r in res.records] == [2, 15]
     dup = next(r for r in res.rejections if r.reason == "duplicate")
     assert "line 2" in dup.detail
@@ -261,12 +261,12 @@ def test_cli_import_json_and_report(tmp_path, scenes_dir, capsys):
                "--json"])
     assert rc == 0
     out = json.loads(capsys.readouterr().out)
-    assert out["rows"] == out["accepted"] + out["rejected"] == 14
-    assert sum(out["reasons"].values()) == out["rejected"] == 12
+    assert out["rows"] == out["accepted"] + out["rejected"] == 15
+    assert sum(out["reasons"].values()) == out["rejected"] == 13
     with open(report, encoding="utf-8", newline="") as f:
         rows = list(csv.DictReader(f))
-    assert len(rows) == 12 and rows[0]["line"] == "3" and rows[0]["reason"] == "empty"
-    assert load_captions(tmp_path / "caps").summary["rejected"] == 12
+    assert len(rows) == 13 and rows[0]["line"] == "3" and rows[0]["reason"] == "empty"
+    assert load_captions(tmp_path / "caps").summary["rejected"] == 13
 
 
 def test_scene_split_is_authoritative_for_vocab_build(tmp_path, scenes_dir, scenes, capsys):
