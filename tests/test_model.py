@@ -758,3 +758,32 @@ def test_layout_holds_under_extreme_logits():
     x = torch.randn(3, V, requires_grad=True)
     out = s._constrain(x, 1)
     assert torch.equal(out[:, s.layout_mask[1] == 0], x[:, s.layout_mask[1] == 0])
+
+
+def test_sampled_sentences_name_only_agents_the_scene_has(batch):
+    """Agent#k is slot k - 1: a scene with fewer agents never hears an Agent#k it lacks, even
+    from a generator that prefers the agent tokens above all, in sampling and in the
+    teacher-forced logits alike; present agents stay sayable."""
+    m = tiny_model("ours")
+    agent_ids = m.config.agent_token_ids
+    with torch.no_grad():
+        m.sentence.out.bias[agent_ids] += 50.0  # every slot's favourite word is an agent
+        out = m(batch, 16, generator=gen())
+        ref = out.token_logits.argmax(-1)[:, :, 0]
+        tf = m(batch, 2, generator=gen(), reference_tokens=ref)
+    am = batch.agent_mask.bool()
+    n_present = am.sum(1)  # slots are filled from 0: the scene's agents are 0..n-1
+    for b in range(am.shape[0]):
+        ids = out.token_ids[b][am[b]]  # [agents, N, M]
+        for k, t in enumerate(agent_ids):
+            said = bool((ids == t).any())
+            if k >= int(n_present[b]):
+                assert not said, f"scene {b} ({int(n_present[b])} agents) said Agent#{k + 1}"
+                lg = tf.token_logits[b][am[b]][..., 1:, t]
+                assert bool((lg <= -1e3).all())
+        assert bool(torch.isin(ids, torch.tensor(agent_ids[: int(n_present[b])])).any())
+    # the row-wise constraint keeps its shape contract
+    s = m.sentence
+    with pytest.raises(ValueError, match="forbid rows"):
+        s._constrain(torch.zeros(3, VOCAB.size), 1,
+                     forbid=(torch.tensor(agent_ids), torch.zeros(2, 4, dtype=torch.bool)))

@@ -551,6 +551,14 @@ class NlcapModel(PreTrainedModel):
             disp = enc["last_disp"].unsqueeze(1).expand(b, n, a, 2)
             h0f = torch.cat([h0, disp.to(h0.dtype)], dim=-1).reshape(b * n * a, -1)
             zf = zs.reshape(-1, c.noise_dim)
+            # an Agent#k whose slot the scene lacks (padding) is never said: there is no agent
+            # to attend to (the same rows in sampling and in the teacher-forced logits)
+            cols = torch.tensor(c.agent_token_ids, dtype=torch.long, device=dev)
+            k_in = min(len(cols), a)
+            present = torch.zeros(b, len(cols), dtype=torch.bool, device=dev)
+            present[:, :k_in] = agent_mask[:, :k_in]
+            forbid_rows = (~present)[:, None, None, :].expand(b, n, a, len(cols)) \
+                .reshape(b * n * a, len(cols))
             fixed = fm = None
             if descriptions is not None:
                 fixed = self._fixed_tokens(descriptions, b, a)
@@ -568,7 +576,8 @@ class NlcapModel(PreTrainedModel):
                 rows = (~fm[..., 0]).reshape(-1).nonzero().squeeze(1)
                 _, ids_s, hot_s = self.sentence.sample(
                     h0f[rows], zf[rows], self.gumbel_temperature, hard_grad=c.straight_through,
-                    generator=generator, greedy=greedy, noise_rows=(r_all, rows))
+                    generator=generator, greedy=greedy, noise_rows=(r_all, rows),
+                    forbid=(cols, forbid_rows[rows]))
                 ids = fixed.unsqueeze(1).expand(b, n, a, m).reshape(r_all, m)
                 ids = ids.index_copy(0, rows, ids_s).reshape(b, n, a, m)
                 emb_s = self.token_embedding(ids=ids_s) if hot_s is None else \
@@ -579,7 +588,7 @@ class NlcapModel(PreTrainedModel):
             else:
                 logits, ids, onehot = self.sentence.sample(
                     h0f, zf, self.gumbel_temperature, hard_grad=c.straight_through,
-                    generator=generator, greedy=greedy)
+                    generator=generator, greedy=greedy, forbid=(cols, forbid_rows))
                 ids = ids.reshape(b, n, a, m)
                 onehot = None if onehot is None else onehot.reshape(b, n, a, m, c.vocab_size)
                 emb = self.token_embedding(ids=ids) if onehot is None else \
@@ -590,7 +599,8 @@ class NlcapModel(PreTrainedModel):
                                       .to(emb.dtype), emb)
             if teacher_logits:
                 ref = self._fixed_tokens(reference_tokens, b, a).unsqueeze(1).expand(b, n, a, m)
-                logits = self.sentence(h0f, zf, reference=ref.reshape(-1, m))
+                logits = self.sentence(h0f, zf, reference=ref.reshape(-1, m),
+                                       forbid=(cols, forbid_rows))
             logits = logits.reshape(b, n, a, m, c.vocab_size)
             tmask = readable_tokens(ids, c.pad_id, c.eos_id) & agent_mask[:, None, :, None]
             agent_ids = torch.tensor(c.agent_token_ids, dtype=ids.dtype, device=dev)

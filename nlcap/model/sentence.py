@@ -119,22 +119,36 @@ class SentenceGenerator(nn.Module):
         self.register_buffer("layout_mask", mask)  # saved: from_pretrained rebuilds on meta
 
     def _constrain(self, logits: torch.Tensor, slots: slice | int,
-                   keep: torch.Tensor | None = None) -> torch.Tensor:
+                   keep: torch.Tensor | None = None,
+                   forbid: tuple[torch.Tensor, torch.Tensor] | None = None) -> torch.Tensor:
         """Impose the layout on ``logits`` of ``slots``: forbidden tokens get
         -LOGIT_CLAMP. ``keep`` (``layout_mask == 0``, all slots) may be passed in when it
-        serves many calls."""
+        serves many calls. ``forbid = (cols [K], rows [R, K] bool)``: per row, token ids
+        ``cols`` that row may not say either (an ``Agent#k`` whose slot the scene lacks)."""
         lm = self.layout_mask[slots]
         ok = (lm == 0) if keep is None else keep[slots]
         # allowed logits are clamped above the forbidden value, so that the layout holds even
         # for logits below -LOGIT_CLAMP or infinite (no inf * 0 = NaN); ordinary logits pass
         # unchanged, and so does their gradient
-        return torch.where(ok, logits.clamp(-LOGIT_CLAMP / 2, LOGIT_CLAMP), lm)
+        out = torch.where(ok, logits.clamp(-LOGIT_CLAMP / 2, LOGIT_CLAMP), lm)
+        if forbid is not None:
+            cols, rows = forbid
+            if rows.shape != (out.shape[0], cols.numel()):
+                raise ValueError(f"forbid rows must be [R={out.shape[0]}, K={cols.numel()}], "
+                                 f"got {tuple(rows.shape)}")
+            sub = out.index_select(-1, cols)
+            rmask = rows if out.dim() == 2 else rows.unsqueeze(1)  # [R, K] / [R, 1, K]
+            sub = torch.where(rmask, sub.new_tensor(-LOGIT_CLAMP), sub)
+            out = out.index_copy(out.dim() - 1, cols, sub)
+        return out
 
     def forward(self, h0: torch.Tensor, z: torch.Tensor,
-                reference: torch.Tensor | None = None) -> torch.Tensor:
+                reference: torch.Tensor | None = None,
+                forbid: tuple[torch.Tensor, torch.Tensor] | None = None) -> torch.Tensor:
         """Logits ``[R, M, V]``. With feedback, ``reference [R, M]`` (token ids) is read as
         the previous token at each step (teacher forcing: the caption loss's logits); it is
-        required then, since free-running logits depend on the sample (use :meth:`sample`)."""
+        required then, since free-running logits depend on the sample (use :meth:`sample`).
+        ``forbid``: per-row token ids the row may not say (see :meth:`_constrain`)."""
         x = torch.cat([self.embed_in(h0), z], dim=-1)
         x = x.unsqueeze(1).expand(x.shape[0], self.max_tokens, x.shape[-1])
         if self.feedback:
@@ -145,19 +159,22 @@ class SentenceGenerator(nn.Module):
             prev = torch.cat([torch.zeros_like(prev[:, :1]), prev], dim=1)
             x = torch.cat([x, prev], dim=-1)
         out, _ = self.lstm(x.contiguous())
-        return self._constrain(self.out(self.drop(out)), slice(None))
+        return self._constrain(self.out(self.drop(out)), slice(None), forbid=forbid)
 
     def sample(self, h0: torch.Tensor, z: torch.Tensor, tau: float = 1.0, *,
                hard_grad: bool = True, generator: torch.Generator | None = None,
-               greedy: bool = False, noise_rows: tuple[int, torch.Tensor] | None = None
+               greedy: bool = False, noise_rows: tuple[int, torch.Tensor] | None = None,
+               forbid: tuple[torch.Tensor, torch.Tensor] | None = None
                ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
         """Free-running sample: ``(logits [R, M, V], ids [R, M], onehot [R, M, V] or None)``
         (see :func:`gumbel_sample`; with feedback each step reads the previous sample,
         through its straight-through one-hot when there is one). ``noise_rows = (R_all,
         rows)``: ``h0`` and ``z`` are rows ``rows`` of R_all; each row gets the Gumbel noise
-        it would get if all R_all rows were sampled (the random stream is unchanged)."""
+        it would get if all R_all rows were sampled (the random stream is unchanged).
+        ``forbid``: per-row token ids the row may not say (see :meth:`_constrain`; its rows
+        are those of ``h0``)."""
         if not self.feedback:
-            logits = self(h0, z)
+            logits = self(h0, z, forbid=forbid)
             ids, onehot = gumbel_sample(logits, tau, hard_grad=hard_grad, generator=generator,
                                         greedy=greedy, noise_rows=noise_rows)
             return logits, ids, onehot
@@ -173,7 +190,7 @@ class SentenceGenerator(nn.Module):
             # one step of self.lstm
             xt = torch.cat([x, prev], dim=-1)
             h, c = lstm_step(xt, h, c, w)
-            lg = self._constrain(self.out(self.drop(h)), t, keep)
+            lg = self._constrain(self.out(self.drop(h)), t, keep, forbid)
             ids, hot = gumbel_sample(lg, tau, hard_grad=hard_grad, generator=generator,
                                      greedy=greedy, noise_rows=noise_rows)
             prev = self.token_in(ids) if hot is None else hot @ self.token_in.weight
