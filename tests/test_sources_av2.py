@@ -186,6 +186,8 @@ def _map_doc(edit):
      r"lane segment 2: successors is a int \(5\), not a list"),
     (lambda s: s["1"].update(predecessors="12"),
      r"lane segment 1: predecessors is a str \('12'\), not a list"),
+    (lambda s: s["2"].update(is_intersection="false"),
+     r"lane segment 2: is_intersection is 'false', not a JSON true / false"),
 ])
 def test_bad_map_values(tmp_path, edit, match):
     pq.write_table(_table(), tmp_path / f"scenario_{SID}.parquet")

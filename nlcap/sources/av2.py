@@ -131,7 +131,10 @@ def map_lanes(path: Path) -> tuple[tuple[Lane, ...], int]:
                 raise BadInput(path, f"{k} is a {type(v).__name__} ({v!r}), not a list of "
                                      "lane ids", where)
             links[k] = tuple(str(x) for x in v or ())
-        inter = bool(seg.get("is_intersection", False))
+        inter = seg.get("is_intersection", False)
+        if not isinstance(inter, bool):  # a JSON string "false" is not false
+            raise BadInput(path, f"is_intersection is {inter!r}, not a JSON true / false",
+                           where)
 
         def nb(v: Any) -> str | None:
             return None if v is None else str(v)
