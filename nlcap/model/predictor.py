@@ -807,7 +807,11 @@ class NlcapModel(PreTrainedModel):
         """Predict Scenes (any mix with the model's future length): world-frame trajectories,
         sentences and attention per selected agent. ``descriptions``: see
         :meth:`encode_descriptions` (the decoder conditions on them instead of sampling).
-        Deterministic for a given ``seed``; runs in eval mode.
+        Deterministic for a given ``seed`` and the same call (scenes, their order and
+        ``batch_size``): one random stream serves the whole call, batch after batch, so a
+        scene's samples also depend on the scenes batched before and with it (as with any
+        batched sampler); to reproduce one scene's samples alone, predict it alone with its
+        seed. Runs in eval mode.
         """
         from ..data import collate
 
