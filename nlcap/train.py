@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import hashlib
 import json
 import math
 import os
@@ -30,8 +29,7 @@ import numpy as np
 import torch
 
 from .data import Batch, BatchConfig, SceneDataset, collate, gc_paused, load_scenes
-
-SPLITS = ("train", "val", "test")
+from .splits import SPLITS, _group_split, split_group, split_of  # noqa: F401 (re-exported)
 
 
 # ----------------------------------------------------------------------------- config
@@ -133,16 +131,15 @@ class TrainConfig:
         return cls(**d)
 
 
-def split_of(scenario_id: str) -> str:
-    """Deterministic 80 / 10 / 10 split by a hash of the scenario id."""
-    h = int.from_bytes(hashlib.sha256(scenario_id.encode()).digest()[:8], "little") / 2**64
-    return "train" if h < 0.8 else ("val" if h < 0.9 else "test")
-
-
 def split_indices(ds: SceneDataset) -> dict[str, list[int]]:
     out: dict[str, list[int]] = {s: [] for s in SPLITS}
+    memo: dict[str, str] = {}  # per group: a chunk's windows hash once
     for i, sid in enumerate(ds.column("scenario_id")):
-        out[split_of(sid)].append(i)
+        g = split_group(sid)
+        sp = memo.get(g)
+        if sp is None:
+            sp = memo[g] = _group_split(g)
+        out[sp].append(i)
     return out
 
 
@@ -364,14 +361,34 @@ def epoch_order(described: np.ndarray, seed: int, epoch: int, rebalance: bool) -
 
 
 # ----------------------------------------------------------------------------- trainer
-def _dist() -> tuple[int, int]:
+def _dist(device: str = "cpu") -> tuple[int, int, str]:
+    """(rank, world size, this rank's device). Under torchrun a CUDA run puts each rank on
+    its own GPU (``LOCAL_RANK``) with NCCL; a CPU run uses gloo."""
     if int(os.environ.get("WORLD_SIZE", "1")) > 1:
         import torch.distributed as dist
 
+        cuda = str(device).startswith("cuda")
+        if cuda:
+            local = int(os.environ.get("LOCAL_RANK", "0"))
+            torch.cuda.set_device(local)
+            device = f"cuda:{local}"
         if not dist.is_initialized():
-            dist.init_process_group("nccl" if torch.cuda.is_available() else "gloo")
-        return dist.get_rank(), dist.get_world_size()
-    return 0, 1
+            dist.init_process_group("nccl" if cuda else "gloo")
+        return dist.get_rank(), dist.get_world_size(), device
+    return 0, 1, device
+
+
+def rank_rows(order: np.ndarray, rank: int, world: int) -> np.ndarray:
+    """This rank's share of an epoch's rows: every rank gets the same number (the order is
+    wrapped round to a multiple of ``world``, as ``DistributedSampler`` pads), so every rank
+    runs the same number of steps and DDP's collectives match."""
+    if world == 1:
+        return order
+    per = -(-len(order) // world)
+    pad = per * world - len(order)
+    if pad:
+        order = np.concatenate([order, np.resize(order, pad)])
+    return order[rank::world]
 
 
 class _GenStep(torch.nn.Module):
@@ -443,7 +460,7 @@ def check_resume_settings(cfg: TrainConfig, saved_file: Path) -> None:
 def train(cfg: TrainConfig, resume: bool = False) -> dict[str, Any]:
     """Train one model; returns the final trainer state (history of losses per epoch)."""
     cfg.validate()
-    rank, world = _dist()
+    rank, world, dev = _dist(cfg.device)
     out = Path(cfg.out)
     state_json = out / "trainer_state.json"
     if out.exists() and any(out.iterdir()) and not resume:
@@ -457,7 +474,7 @@ def train(cfg: TrainConfig, resume: bool = False) -> dict[str, Any]:
     if isinstance(info["n_past"], list) or isinstance(info["n_future"], list):
         raise ValueError(f"{cfg.data}: scenes of several horizons {info['n_past']} / "
                          f"{info['n_future']}; convert with one --past/--future")
-    model = make_model(cfg, vocab, emb, info["n_past"], info["n_future"]).to(cfg.device)
+    model = make_model(cfg, vocab, emb, info["n_past"], info["n_future"]).to(dev)
     splits = split_indices(ds)
     pool = list(range(len(ds))) if cfg.train_split == "all" else splits["train"]
     train_idx = pool[: cfg.max_train_scenes] if cfg.max_train_scenes else pool
@@ -477,7 +494,14 @@ def train(cfg: TrainConfig, resume: bool = False) -> dict[str, Any]:
                              f"{vds.info()['n_future']} differ from {cfg.data}'s")
         val = ArrayCache(vds, range(len(vds)), bcfg, None)
     else:
-        val = ArrayCache(ds, splits["val"] or train_idx[:32], bcfg, tokens)
+        val_idx = splits["val"]
+        if not val_idx:  # few split groups (one SUMO chunk, one log): say so, never silently
+            val_idx = train_idx[:32]
+            if rank == 0:
+                print(f"nlcap train: {cfg.data} has no scene in the val split (it is by split "
+                      f"group, nlcap.splits); validating on {len(val_idx)} training scenes "
+                      "(pass --val-data for a real validation set)", file=sys.stderr)
+        val = ArrayCache(ds, val_idx, bcfg, tokens)
     described = tokens.described()[train_idx] if tokens else np.zeros(len(train_idx), bool)
 
     opt_g = torch.optim.Adam(model.generator_parameters(), lr=cfg.lr, betas=cfg.betas)
@@ -494,16 +518,28 @@ def train(cfg: TrainConfig, resume: bool = False) -> dict[str, Any]:
         opt_g.load_state_dict(ts["opt_g"])
         opt_d.load_state_dict(ts["opt_d"])
         torch.set_rng_state(ts["torch_rng"])
+        if "cuda_rng" in ts and torch.cuda.is_available():
+            torch.cuda.set_rng_state_all(ts["cuda_rng"])
     elif rank == 0:
         out.mkdir(parents=True, exist_ok=True)
         (out / "train_config.json").write_text(json.dumps(asdict(cfg), indent=1))
     if tokens is not None:  # what the descriptions matched and how many were cut
         state["language"] = tokens.report
+    elif uses_lang:
+        state["language"] = None
+        if rank == 0:
+            print(f"nlcap train: warning: {cfg.data} has no descriptions (run nlcap annotate, "
+                  "or pass --captions); the words of this language model get no caption "
+                  "loss and learn no meaning", file=sys.stderr)
+    state["val_scenes"] = {"source": "val_data" if cfg.val_data else
+                           ("val" if splits["val"] else "train (no val split)"),
+                           "scenes": len(val)}
     step_mod = model
     if world > 1:
         from torch.nn.parallel import DistributedDataParallel as DDP
 
-        step_mod = DDP(_GenStep(model), find_unused_parameters=True)
+        ids = [torch.device(dev).index] if str(dev).startswith("cuda") else None
+        step_mod = DDP(_GenStep(model), device_ids=ids, find_unused_parameters=True)
     else:
         step_mod = _GenStep(model)
     writer = None
@@ -514,16 +550,16 @@ def train(cfg: TrainConfig, resume: bool = False) -> dict[str, Any]:
             writer = SummaryWriter(str(out / "tb"))
         except ImportError:
             writer = None
-    total_steps = cfg.epochs * math.ceil(len(cache) / (cfg.batch_size * world))
+    per_rank = -(-len(cache) // world)
+    total_steps = cfg.epochs * math.ceil(per_rank / cfg.batch_size)
     for epoch in range(state["epoch"], cfg.epochs):
         model.train()
-        order = epoch_order(described, cfg.seed, epoch, cfg.rebalance)
-        order = order[rank::world]
+        order = rank_rows(epoch_order(described, cfg.seed, epoch, cfg.rebalance), rank, world)
         sums: dict[str, float] = {}
-        nb = 0
+        counts: dict[str, int] = {}  # per loss: the batches that gave it (gen / disc steps)
         bar = _bar(cfg, rank, len(order), epoch)
         for k in range(0, len(order), cfg.batch_size):
-            batch = cache.batch(order[k: k + cfg.batch_size]).to(cfg.device)
+            batch = cache.batch(order[k: k + cfg.batch_size]).to(dev)
             frac = state["step"] / max(1, total_steps - 1)
             tau = cfg.tau_start + (cfg.tau_end - cfg.tau_start) * min(1.0, frac)
             model.set_gumbel_temperature(tau)
@@ -542,7 +578,7 @@ def train(cfg: TrainConfig, resume: bool = False) -> dict[str, Any]:
                 parts = losses.items() if losses is not None else {"loss": float(total.detach())}
             for kk, vv in parts.items():
                 sums[kk] = sums.get(kk, 0.0) + vv
-            nb += 1
+                counts[kk] = counts.get(kk, 0) + 1
             state["step"] += 1
             if writer and state["step"] % cfg.log_every == 0:
                 for kk, vv in parts.items():
@@ -553,8 +589,8 @@ def train(cfg: TrainConfig, resume: bool = False) -> dict[str, Any]:
                 bar.set_postfix({kk: f"{vv:.3f}" for kk, vv in parts.items()})
         if bar is not None:
             bar.close()
-        val_ade = validate(model, val, cfg)
-        rec = {"epoch": epoch + 1, **{kk: vv / max(1, nb) for kk, vv in sums.items()},
+        val_ade = validate(model, val, cfg, dev)
+        rec = {"epoch": epoch + 1, **{kk: vv / counts[kk] for kk, vv in sums.items()},
                "val_min_ade_joint": val_ade}
         state["history"].append(rec)
         state["epoch"] = epoch + 1
@@ -598,15 +634,16 @@ def _bar(cfg: TrainConfig, rank: int, n: int, epoch: int):
 
 
 @torch.no_grad()
-def validate(model, cache: ArrayCache, cfg: TrainConfig) -> float:
+def validate(model, cache: ArrayCache, cfg: TrainConfig, device: str | None = None) -> float:
     """Joint min-of-N ADE on the validation split with a fixed noise seed (no RNG side effects)."""
     from .model import losses as L
 
+    dev = device or cfg.device
     model.eval()
-    g = torch.Generator(device=cfg.device).manual_seed(cfg.seed + 1)
+    g = torch.Generator(device=dev).manual_seed(cfg.seed + 1)
     tot = n = 0.0
     for k in range(0, len(cache), 64):
-        b = cache.batch(list(range(k, min(len(cache), k + 64)))).to(cfg.device)
+        b = cache.batch(list(range(k, min(len(cache), k + 64)))).to(dev)
         out = model(b, cfg.n_samples, generator=g)
         v = L.min_ade_joint(out.trajectories, b.future, b.future_valid, b.agent_mask)
         tot += float(v) * len(b.past)
@@ -621,8 +658,11 @@ def save_checkpoint(out: Path, model, opt_g, opt_d, state: dict) -> None:
     tl.disable_progress_bar()
     _atomic_dir(out / "checkpoint", lambda d: model.save_pretrained(d))
     tmp = out / ".trainer_state.pt.tmp"
-    torch.save({"opt_g": opt_g.state_dict(), "opt_d": opt_d.state_dict(),
-                "torch_rng": torch.get_rng_state()}, tmp)
+    rng = {"opt_g": opt_g.state_dict(), "opt_d": opt_d.state_dict(),
+           "torch_rng": torch.get_rng_state()}
+    if torch.cuda.is_available() and torch.cuda.is_initialized():
+        rng["cuda_rng"] = torch.cuda.get_rng_state_all()  # the noise of a CUDA run
+    torch.save(rng, tmp)
     os.replace(tmp, out / "trainer_state.pt")
     tmpj = out / ".trainer_state.json.tmp"
     tmpj.write_text(json.dumps(state, indent=1))

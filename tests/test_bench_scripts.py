@@ -52,3 +52,13 @@ def test_real_batch_step_reports_slots_and_suffixes(sim_dataset, tmp_path, capsy
     assert out["bench"]["agents_per_slot"] == 1.0 and out["bench"]["agents"] == 32
     for r in out.values():
         assert r["agents_per_s"] > 0 and 0.0 <= r["suffix_padding"] < 1.0
+
+
+def test_split_leak_counts_the_old_rule_and_none_by_chunk(sim_dataset, capsys):
+    mod = load_bench("split_leak")
+    assert mod.main(["--data", str(sim_dataset), "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["window"]["leaked"] > 0 and out["group"]["leaked"] == 0
+    for r in out.values():
+        assert r["train"] + r["val"] + r["test"] == 60
+        assert r["leaked_focal"] <= r["leaked"] <= r["test"]

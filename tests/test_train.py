@@ -46,6 +46,72 @@ def test_resume_ends_where_an_uninterrupted_run_ends(tiny, tmp_path):
     assert not all(torch.equal(wa[k], wc[k]) for k in wa)
 
 
+def test_interrupted_language_run_resumes_bit_for_bit(tiny, tmp_path, monkeypatch):
+    """A run of ``ours`` with the GAN (Gumbel sampling, both optimisers, the temperature
+    schedule) interrupted after its first epoch's checkpoint and resumed with the same
+    settings ends where the uninterrupted run ends."""
+    import nlcap.train as T
+
+    train(_cfg(tiny, tmp_path / "a", decoder="ours"))
+    orig = T.save_checkpoint
+
+    def crash(*a, **k):
+        orig(*a, **k)
+        raise KeyboardInterrupt("interrupted after the checkpoint")
+
+    monkeypatch.setattr(T, "save_checkpoint", crash)
+    with pytest.raises(KeyboardInterrupt):
+        train(_cfg(tiny, tmp_path / "b", decoder="ours"))
+    monkeypatch.setattr(T, "save_checkpoint", orig)
+    assert json.loads((tmp_path / "b" / "trainer_state.json").read_text())["epoch"] == 1
+    train(_cfg(tiny, tmp_path / "b", decoder="ours"), resume=True)
+    wa, wb = _weights(tmp_path / "a"), _weights(tmp_path / "b")
+    assert all(torch.equal(wa[k], wb[k]) for k in wa)
+    sa = json.loads((tmp_path / "a" / "trainer_state.json").read_text())
+    sb = json.loads((tmp_path / "b" / "trainer_state.json").read_text())
+    assert sa["history"] == sb["history"]
+
+
+def test_epoch_losses_are_means_over_the_batches_that_gave_them(tiny, tmp_path, monkeypatch):
+    """With the GAN on, generator and discriminator steps alternate: each loss in the history
+    is the mean over its own steps (not over all batches)."""
+    from nlcap.model import NlcapModel
+
+    seen: dict[str, list[float]] = {"ade": [], "disc": []}
+    gen, disc = NlcapModel.compute_losses, NlcapModel.discriminator_loss
+
+    def rec_gen(self, *a, **k):
+        out = gen(self, *a, **k)
+        seen["ade"].append(out.items()["ade"])
+        return out
+
+    def rec_disc(self, *a, **k):
+        out = disc(self, *a, **k)
+        seen["disc"].append(float(out.detach()))
+        return out
+
+    monkeypatch.setattr(NlcapModel, "compute_losses", rec_gen)
+    monkeypatch.setattr(NlcapModel, "discriminator_loss", rec_disc)
+    state = train(_cfg(tiny, tmp_path / "g", epochs=1))
+    (rec,) = state["history"]
+    assert len(seen["ade"]) >= 2 and len(seen["disc"]) >= 2
+    assert rec["ade"] == pytest.approx(np.mean(seen["ade"]), rel=1e-12)
+    assert rec["disc"] == pytest.approx(np.mean(seen["disc"]), rel=1e-12)
+
+
+def test_every_rank_gets_the_same_number_of_rows():
+    from nlcap.train import rank_rows
+
+    for n in (1, 16, 17, 45, 65, 100):
+        order = np.random.default_rng(n).permutation(n)
+        for world in (1, 2, 3, 4):
+            parts = [rank_rows(order, r, world) for r in range(world)]
+            assert len({len(p) for p in parts}) == 1
+            assert set(np.concatenate(parts)) == set(order)  # every row, a few twice
+            assert sum(map(len, parts)) - n < world
+    assert np.array_equal(rank_rows(np.arange(5), 0, 1), np.arange(5))
+
+
 def test_refuses_to_overwrite_a_run(tiny, tmp_path):
     train(_cfg(tiny, tmp_path / "a", epochs=1))
     with pytest.raises(FileExistsError, match="--resume"):
@@ -148,6 +214,53 @@ def test_split_is_stable():
     assert 0.75 < shares.count("train") / 2000 < 0.85
 
 
+def test_split_keeps_a_recording_whole():
+    from nlcap.splits import split_group
+
+    assert split_group("sumo-s1-c0003-v12-t1050") == "sumo-s1-c0003"
+    assert split_group("sumo-s1-c0003-vped.1-t5") == "sumo-s1-c0003"
+    assert split_group("eth/biwi_eth@120") == split_group("eth/biwi_eth@125") == "eth/biwi_eth"
+    assert split_group("a@b@7") == "a@b"
+    assert split_group("0a1b2c") == "0a1b2c"  # an Argoverse / Waymo scenario: its own
+    # every window of a chunk lands where the chunk lands; chunks spread over the splits
+    for c in range(40):
+        got = {split_of(f"sumo-s1-c{c:04d}-v{v}-t{t}") for v in range(5) for t in range(0, 900, 45)}
+        assert got == {split_of(f"sumo-s1-c{c:04d}")}
+    assert {split_of(f"sumo-s1-c{c:04d}") for c in range(40)} == {"train", "val", "test"}
+    assert {split_of(f"log{k}@{s}") for k in range(3) for s in range(50)} == \
+        {split_of(f"log{k}") for k in range(3)}
+
+
+def test_no_vehicle_second_is_in_two_splits(sim_dataset):
+    """Windows of one SUMO chunk overlap in time and share vehicles: the split must not put
+    a vehicle's same steps in two splits. The window-level hash (the rule before) does so on
+    this very dataset, so the check can fail."""
+    import hashlib
+    import re
+
+    def window_hash(sid):
+        h = int.from_bytes(hashlib.sha256(sid.encode()).digest()[:8], "little") / 2**64
+        return "train" if h < 0.8 else ("val" if h < 0.9 else "test")
+
+    ds = load_scenes(sim_dataset)
+    steps = ds[0].n_steps
+    wins = []
+    for s in ds:
+        chunk, t = re.match(r"^(sumo-s\d+-c\d+)-v.+-t(\d+)$", s.scenario_id).groups()
+        wins.append((s.scenario_id, chunk, int(t), set(s.track_ids)))
+
+    def leaks(rule):
+        n = 0
+        for i, (a, ca, ta, va) in enumerate(wins):
+            for b, cb, tb, vb in wins[i + 1:]:
+                if ca == cb and abs(ta - tb) < steps and va & vb and rule(a) != rule(b):
+                    n += 1
+        return n
+
+    assert leaks(window_hash) > 0
+    assert leaks(split_of) == 0
+
+
 def test_bad_config():
     with pytest.raises(ValueError, match="apply to --decoder ours"):
         TrainConfig(data="x", out="y", decoder="lstm", no_attention=True).validate()
@@ -167,6 +280,9 @@ def test_ddp_two_processes_on_cpu(tiny, tmp_path):
     r = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2",
                         "-m", "nlcap.train", "--data", str(tiny), "--decoder", "ours",
                         "--epochs", "1", "--batch-size", "8", "--out", str(out),
+                        # 33 scenes: 17 + 16 rows would be 3 steps on one rank and 2 on the
+                        # other (a collective mismatch); the order is padded to 17 + 17
+                        "--max-train-scenes", "33",
                         "--no-progress"], capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr[-2000:]
     state = json.loads((out / "trainer_state.json").read_text())

@@ -79,6 +79,7 @@ from pathlib import Path
 from typing import Any, Iterable, Iterator, Sequence
 
 from ..data import gc_paused
+from ..splits import split_of
 from ..vocab.natural import has_words
 
 REQUIRED_COLUMNS = ("scenario_id", "track_id", "caption")
@@ -154,12 +155,10 @@ class ImportResult:
 
 
 def default_split(scenario_id: str) -> str:
-    """A stable split from a hash of the scenario id, the same rule as training's
-    (``nlcap.train.split_of``): ``train`` 80 %, ``val`` 10 %, ``test`` 10 %; every caption
-    of a scene lands in the split of its scene."""
-    h = int.from_bytes(hashlib.sha256(scenario_id.encode("utf-8")).digest()[:8], "little")
-    u = h / 2.0 ** 64
-    return "train" if u < 0.8 else "val" if u < 0.9 else "test"
+    """The scene's split, training's rule (:func:`nlcap.splits.split_of`: a hash of the
+    scene's split group, so windows of one recording stay together): ``train`` 80 %,
+    ``val`` 10 %, ``test`` 10 %; every caption of a scene lands in the split of its scene."""
+    return split_of(scenario_id)
 
 
 # ---------------------------------------------------------------------------- reading

@@ -55,7 +55,9 @@ def min_ade_joint(pred: torch.Tensor, future: torch.Tensor, future_valid: torch.
 def caption_cross_entropy(logits: torch.Tensor, tokens: torch.Tensor, has_tokens: torch.Tensor,
                           pad_id: int = 0) -> torch.Tensor:
     """Mean token cross-entropy (nats) over positions ``tokens != pad`` of agents with
-    ``has_tokens``.
+    ``has_tokens``. The ``<bos>`` slot counts too: the generator's layout forces it, so its
+    term is about 0 and the mean is that of the words and ``<eos>`` times (k + 1) / (k + 2)
+    for k words (kept so, as every measured table was trained with it).
 
     logits ``[B, A, N, M, V]`` (every sample's logits are scored against the one
     reference) or ``[B, A, M, V]``; tokens ``[B, A, M]`` (long); has_tokens ``[B, A]``.
