@@ -1282,18 +1282,27 @@ def _lane_block(ch, cfg, D3, S3, colg, is_int, V, has_links, graph: _LaneGraph, 
     ar = np.arange(n)
     final = fut[ar, :, lastv]
     d2 = np.where(in_set & ~far[:, None, :], D3, big)
-    o1 = d2.argmin(1)  # [n, Tl]
+    # the nearest column per step and the next one (argmin over the columns, then again with
+    # the first set to big), in passes over the few columns: strict < keeps argmin's choice,
+    # the first of equal distances (an argmin over a middle axis copies the array first)
+    k1 = np.zeros((n, Tl), np.int64)
+    d1 = d2[:, 0].copy()
+    for k in range(1, K):
+        k1[d2[:, k] < d1] = k
+        np.minimum(d1, d2[:, k], out=d1)
+    g2 = np.full((n, Tl, 2), -1, np.int64)
+    g2[..., 0] = np.where(d1 < big, np.take_along_axis(colg, k1, 1), -1)
     if K >= 2:
-        d2b = d2.copy()
-        d2b[ar[:, None], o1, tt[None, :]] = big
-        o2 = np.stack([o1, d2b.argmin(1)], -1)
-    else:
-        o2 = np.stack([o1, o1], -1)
-    g2 = colg[ar[:, None, None], o2]
-    ok2 = d2[ar[:, None, None], o2, tt[None, :, None]] < big
-    if K < 2:
-        ok2[..., 1] = False
-    g2 = np.where(ok2, g2, -1)
+        k2 = np.zeros((n, Tl), np.int64)
+        dk = np.where(k1 == 0, big, d2[:, 0])
+        for k in range(1, K):
+            v = np.where(k1 == k, big, d2[:, k])
+            k2[v < dk] = k
+            np.minimum(dk, v, out=dk)
+        # the second's own distance: where every other column is big, argmin gives column
+        # 0, which may be the first one (then its distance is d1)
+        ok2 = np.where(k2 == k1, d1, dk) < big
+        g2[..., 1] = np.where(ok2, np.take_along_axis(colg, k2, 1), -1)
     return lab, last_in, final, g2
 
 
@@ -1378,11 +1387,11 @@ class _LaneGraph:
         have = self._have[kind]
         miss = np.unique(gs[~have[gs]])
         if len(miss):
-            lanes = self.lanes
-            tup = [getattr(lanes[g], kind) for g in miss.tolist()]
+            # attribute reads and flattening in C (map / chain), not per lane in Python
+            tup = list(map(operator.attrgetter(kind), map(self.lanes.__getitem__, miss.tolist())))
             cnt = np.fromiter(map(len, tup), np.int64, len(tup))
             owners = np.repeat(miss, cnt)
-            tgt = self._resolve(owners, [x for t in tup for x in t])
+            tgt = self._resolve(owners, list(itertools.chain.from_iterable(tup)))
             found = tgt >= 0
             fo = owners[found]
             rank = np.arange(len(fo)) - np.searchsorted(fo, fo)  # order within the lane
@@ -1402,11 +1411,11 @@ class _LaneGraph:
         have = self._have["sides"]
         miss = np.unique(gs[~have[gs]])
         if len(miss):
-            lanes = self.lanes
-            ml = miss.tolist()
-            ids = [lanes[g].left_neighbor for g in ml] + [lanes[g].right_neighbor for g in ml]
+            got = list(map(self.lanes.__getitem__, miss.tolist()))
+            ids = list(map(operator.attrgetter("left_neighbor"), got))
+            ids += map(operator.attrgetter("right_neighbor"), got)
             r = self._resolve(np.concatenate([miss, miss]), ids)
-            self._sides[miss, 0], self._sides[miss, 1] = r[: len(ml)], r[len(ml):]
+            self._sides[miss, 0], self._sides[miss, 1] = r[: len(got)], r[len(got):]
             have[miss] = True
         return self._sides[gs]
 
