@@ -1903,9 +1903,6 @@ def _crossings(blocks_a, blocks_b, na: int, nb: int):
     q, ba, bb = np.nonzero(over)
     if not len(q):
         return ca, cb
-    ar = np.arange(_BLOCK)
-    ia = ba[:, None] * _BLOCK + ar[None, :]  # [M, blk]
-    ib = bb[:, None] * _BLOCK + ar[None, :]
     SA, SB = pka[q, ba], pkb[q, bb]  # [M, blk, 5]
     A0, A1 = SA[:, :, None, 0:2], SA[:, :, None, 2:4]
     C0, C1 = SB[:, None, :, 0:2], SB[:, None, :, 2:4]
@@ -1913,22 +1910,24 @@ def _crossings(blocks_a, blocks_b, na: int, nb: int):
     def orient(ax, ay, bx, by, cx, cy):
         return (bx - ax) * (cy - ay) - (by - ay) * (cx - ax)
 
+    # b's ends on either side of segment a, for every segment pair of the blocks; a's ends
+    # on either side of b only where that holds (the same values, on the few such pairs)
     o1 = orient(A0[..., 0], A0[..., 1], A1[..., 0], A1[..., 1], C0[..., 0], C0[..., 1])
     o2 = orient(A0[..., 0], A0[..., 1], A1[..., 0], A1[..., 1], C1[..., 0], C1[..., 1])
-    o3 = orient(C0[..., 0], C0[..., 1], C1[..., 0], C1[..., 1], A0[..., 0], A0[..., 1])
-    o4 = orient(C0[..., 0], C0[..., 1], C1[..., 0], C1[..., 1], A1[..., 0], A1[..., 1])
-    cross = ((o1 * o2 < 0) & (o3 * o4 < 0) & (SA[:, :, None, 4] > 0)
-             & (SB[:, None, :, 4] > 0))
-    xa, xb = cross.any(2), cross.any(1)  # [M, blk]
-    na_, nb_ = ca.shape[1], cb.shape[1]
-    qa, ka = np.nonzero(xa)
-    sa_ = ia[qa, ka]
-    m = sa_ < na_
-    ca[q[qa][m], sa_[m]] = True
-    qb, kb = np.nonzero(xb)
-    sb_ = ib[qb, kb]
-    m = sb_ < nb_
-    cb[q[qb][m], sb_[m]] = True
+    m, ka, kb = np.nonzero((o1 * o2 < 0) & (SA[:, :, None, 4] > 0) & (SB[:, None, :, 4] > 0))
+    a0, a1 = SA[m, ka, 0:2], SA[m, ka, 2:4]
+    c0, c1 = SB[m, kb, 0:2], SB[m, kb, 2:4]
+    o3 = orient(c0[:, 0], c0[:, 1], c1[:, 0], c1[:, 1], a0[:, 0], a0[:, 1])
+    o4 = orient(c0[:, 0], c0[:, 1], c1[:, 0], c1[:, 1], a1[:, 0], a1[:, 1])
+    x = o3 * o4 < 0
+    m, ka, kb = m[x], ka[x], kb[x]
+    sa_ = ba[m] * _BLOCK + ka  # the crossing segments' indices (padding: beyond the last)
+    ok = sa_ < ca.shape[1]
+    ca[q[m][ok], sa_[ok]] = True
+    sb_ = bb[m] * _BLOCK + kb
+    ok = sb_ < cb.shape[1]
+    cb[q[m][ok], sb_[ok]] = True
+    return ca, cb
     return ca, cb
 
 
