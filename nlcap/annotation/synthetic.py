@@ -637,6 +637,13 @@ def _runs(lab: np.ndarray):
     return rs, cs, ce, lab[rs, cs]
 
 
+def _unique(x: np.ndarray) -> np.ndarray:
+    """``np.unique(x)`` (sorted distinct values) of an integer array, by a sort: numpy 2's
+    hash-based unique takes about four times as long on these sizes."""
+    s = np.sort(x)
+    return s[np.concatenate([[True], s[1:] != s[:-1]])] if len(s) else s
+
+
 def _cross_groups(gl: np.ndarray, gr: np.ndarray, n_groups: int):
     """All (left, right) index pairs with the same group id. ``gr`` must be sorted."""
     cr = np.bincount(gr, minlength=n_groups)
@@ -1222,7 +1229,7 @@ def _lane_block(ch, cfg, D3, S3, colg, is_int, V, has_links, graph: _LaneGraph, 
     chr_ = np.zeros((n, Tl), bool)
     if need.any():
         involved = ((before | after) & need[:, None, :]).any(2)  # [n, K]
-        rel = _lane_relations(graph, np.unique(colg[involved & (colg >= 0)]))
+        rel = _lane_relations(graph, _unique(colg[involved & (colg >= 0)]))
         big_l = np.int64(len(graph.lanes) + 1)
         valid_q = involved[:, :, None] & involved[:, None, :] & ~np.eye(K, dtype=bool)[None]
         qa, qk, qk2 = np.nonzero(valid_q)
@@ -1329,7 +1336,7 @@ def _lane_change_at_end(cfg, lab, D3, colg, V, w, graph: _LaneGraph):
         return
     g1, g2 = colg[ar, k1], colg[ar, k2]
     cand &= (g1 >= 0) & (g2 >= 0)
-    rel = _lane_relations(graph, np.unique(g1[cand]))
+    rel = _lane_relations(graph, _unique(g1[cand]))
     if not len(rel["keys"]):
         return
     q = g1 * np.int64(len(graph.lanes) + 1) + g2
@@ -1385,7 +1392,7 @@ class _LaneGraph:
         """``[len(gs), D]`` successors / predecessors of lanes ``gs`` (padded with -1)."""
         gs = np.asarray(gs, np.int64)
         have = self._have[kind]
-        miss = np.unique(gs[~have[gs]])
+        miss = _unique(gs[~have[gs]])
         if len(miss):
             # attribute reads and flattening in C (map / chain), not per lane in Python
             tup = list(map(operator.attrgetter(kind), map(self.lanes.__getitem__, miss.tolist())))
@@ -1409,7 +1416,7 @@ class _LaneGraph:
         """``[len(gs), 2]`` (left, right) neighbours of lanes ``gs``, -1 for none."""
         gs = np.asarray(gs, np.int64)
         have = self._have["sides"]
-        miss = np.unique(gs[~have[gs]])
+        miss = _unique(gs[~have[gs]])
         if len(miss):
             got = list(map(self.lanes.__getitem__, miss.tolist()))
             ids = list(map(operator.attrgetter("left_neighbor"), got))
@@ -1533,7 +1540,7 @@ def _follow(ch: _Chunk, cfg: SyntheticConfig, pairs, heading: np.ndarray, lane):
             # successors of the target's last lanes
             sp = lane["succ_pad"]
             sr, sc_ = np.nonzero(sp >= 0)
-            skey = np.unique(sr * big_l + sp[sr, sc_])
+            skey = _unique(sr * big_l + sp[sr, sc_])
             hit = np.zeros(len(pp), bool)
             for c2 in (0, 1):
                 g = gj[:, c2]
@@ -1752,7 +1759,9 @@ def _extensions(ch: _Chunk, cfg: SyntheticConfig, lane, agents: np.ndarray, forw
     rows_a = cand[sub]
     own = None
     if fan:  # one row per chain, plus an empty one for each agent without a chain, by agent
-        bare = np.setdiff1d(np.arange(n), rows_a)
+        bare = np.ones(n, bool)
+        bare[rows_a] = False
+        bare = np.flatnonzero(bare)  # agents without a chain
         own_all = np.concatenate([rows_a, bare])
         order = np.argsort(own_all, kind="stable")
         own = own_all[order]
@@ -1963,12 +1972,12 @@ def _yield(ch: _Chunk, cfg: SyntheticConfig, pairs, speed: np.ndarray, lane=None
         return empty
     i, j = i[ok], j[ok]
     # per agent extensions (computed once per agent)
-    ui = np.unique(i)
-    uj = np.unique(j)
+    ui = _unique(i)
+    uj = _unique(j)
     fan = cfg.yield_fork != "stop" and lane is not None
     # forward extensions: the other's (to its fork), and the target's: the same, or with
     # fan one path per way on, each pair repeated per path of its target (``pair``)
-    ua = uj if fan else np.union1d(ui, uj)
+    ua = uj if fan else _unique(np.concatenate([ui, uj]))
     fP, fT, fO = _extensions(ch, cfg, lane, ua, True, speed, heading)
     bP, bT, bO = _extensions(ch, cfg, lane, uj, False, speed, heading)
     rja = np.searchsorted(ua, j)
