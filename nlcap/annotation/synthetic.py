@@ -2026,43 +2026,31 @@ def _yield(ch: _Chunk, cfg: SyntheticConfig, pairs, speed: np.ndarray, lane=None
     if pair is not None:
         pair = pair[ok]
 
-    def meets(sel):
+    def arclen(p, v, e):
+        seg = np.sqrt(((p[:, 1:] - p[:, :-1]) ** 2).sum(-1))
+        seg = np.where(v[:, 1:] & v[:, :-1], seg, 0.0)
+        cum = np.concatenate([np.zeros((len(p), 1)), np.cumsum(seg, 1)], 1)
+        return cum[np.arange(len(p)), e]
+
+    def meets(sel, prune: bool = True):
         """The tests below on rows ``sel`` (each row on its own): Yield per row, the
-        target's and the other's arrival steps, and the intermediate values."""
+        target's and the other's arrival steps, and the intermediate values. The target's
+        tests come first; with ``prune`` the other's run only on the rows that pass them
+        (the others cannot yield; their other's values are left at 0 / False)."""
         i, j, pi, vi, ti, pj, vj, tj = (x[sel] for x in (i_, j_, pi_, vi_, ti_, pj_, vj_, tj_))
+        Q = len(i)
+        ar = np.arange(Q)
         # which points lie in the shared area: within the buffer of the other's path, or where
         # a segment crosses it (exact tests, only on blocks of segments whose boxes are near)
         bi, bj = _seg_blocks(pi, vi), _seg_blocks(pj, vj)
         ci, cj = _crossings(bi, bj, pi.shape[1], pj.shape[1])
         in_i = _near_path(pi, vi, bj, b)
         in_i[:, 1:] |= ci
-        in_j = _near_path(pj, vj, bi, b)
-        in_j[:, 1:] |= cj
-        has_i, has_j = in_i.any(1), in_j.any(1)
+        has_i = in_i.any(1)
         ei = np.argmax(in_i, 1)  # first point in the shared area
-        ej = np.argmax(in_j, 1)
-        Q = len(i)
-        ar = np.arange(Q)
-        ti_e, tj_e = ti[ar, ei], tj[ar, ej]  # window steps (extrapolated outside the window)
-        gap_ok = (ti_e - tj_e) * dt > cfg.yield_time_gap
+        ti_e = ti[ar, ei]  # window step (extrapolated outside the window)
         future = ti_e > t0
-
-        def arclen(p, v, e):
-            seg = np.sqrt(((p[:, 1:] - p[:, :-1]) ** 2).sum(-1))
-            seg = np.where(v[:, 1:] & v[:, :-1], seg, 0.0)
-            cum = np.concatenate([np.zeros((len(p), 1)), np.cumsum(seg, 1)], 1)
-            return cum[np.arange(len(p)), e]
-
-        pre_ok = (arclen(pi, vi, ei) > cfg.yield_prefix) & (arclen(pj, vj, ej) > cfg.yield_prefix)
-        # the other's first point is far from the target's approach (segments before ei)
-        fj = np.argmax(vj, 1)
-        pf = pj[ar, fj]
-        dstart, _ = _point_seg(pf[:, None, 0], pf[:, None, 1], pi[:, :-1, 0], pi[:, :-1, 1],
-                               pi[:, 1:, 0], pi[:, 1:, 1], False)
-        dstart = np.where(vi[:, 1:] & vi[:, :-1] & vj[ar, fj][:, None], dstart, big)
-        before_e = np.arange(pi.shape[1] - 1)[None, :] < ei[:, None]
-        dstart = np.where(before_e, dstart, big).min(1)
-        init_ok = dstart > cfg.yield_initial_distance
+        pre_i = arclen(pi, vi, ei) > cfg.yield_prefix
         # the target slows on its approach (window steps before it reaches the area)
         W = window_steps(cfg.yield_slow_window, dt)
         se = np.minimum(np.ceil(ti_e), T - 1).astype(np.int64)
@@ -2077,7 +2065,31 @@ def _yield(ch: _Chunk, cfg: SyntheticConfig, pairs, speed: np.ndarray, lane=None
         # at most yield_wait_lag after the other reaches the area (the first step within
         # yield_stop_speed of that least speed, so that jitter while stopped cannot move it)
         slowest = np.argmax(win & (v <= vmin[:, None] + cfg.yield_stop_speed), 1)
-        wait_ok = slowest <= tj_e + cfg.yield_wait_lag / dt
+        # the other's tests, on the rows still in question
+        o = np.nonzero(has_i & future & pre_i & slow_ok)[0] if prune else ar
+        has_j, pre_j, gap_ok, init_ok, wait_ok = (np.zeros(Q, bool) for _ in range(5))
+        tj_e, dstart = np.zeros(Q), np.zeros(Q, pi.dtype)
+        if len(o):
+            pio, vio, pjo, vjo, eio = pi[o], vi[o], pj[o], vj[o], ei[o]
+            in_j = _near_path(pjo, vjo, tuple(x[o] for x in bi), b)
+            in_j[:, 1:] |= cj[o]
+            has_j[o] = in_j.any(1)
+            ej = np.argmax(in_j, 1)
+            tj_e[o] = tj[o, ej]
+            gap_ok[o] = (ti_e[o] - tj_e[o]) * dt > cfg.yield_time_gap
+            pre_j[o] = arclen(pjo, vjo, ej) > cfg.yield_prefix
+            # the other's first point is far from the target's approach (segments before ei)
+            ao = np.arange(len(o))
+            fj = np.argmax(vjo, 1)
+            pf = pjo[ao, fj]
+            ds, _ = _point_seg(pf[:, None, 0], pf[:, None, 1], pio[:, :-1, 0], pio[:, :-1, 1],
+                               pio[:, 1:, 0], pio[:, 1:, 1], False)
+            ds = np.where(vio[:, 1:] & vio[:, :-1] & vjo[ao, fj][:, None], ds, big)
+            before_e = np.arange(pi.shape[1] - 1)[None, :] < eio[:, None]
+            dstart[o] = np.where(before_e, ds, big).min(1)
+            init_ok[o] = dstart[o] > cfg.yield_initial_distance
+            wait_ok[o] = slowest[o] <= tj_e[o] + cfg.yield_wait_lag / dt
+        pre_ok = pre_i & pre_j
         y = has_i & has_j & gap_ok & future & pre_ok & init_ok & slow_ok & wait_ok
         return y, ti_e, tj_e, dict(i=i, j=j, has_i=has_i, has_j=has_j, si=ti_e, sj=tj_e,
                                    gap_ok=gap_ok, future=future, pre_ok=pre_ok,
@@ -2086,7 +2098,7 @@ def _yield(ch: _Chunk, cfg: SyntheticConfig, pairs, speed: np.ndarray, lane=None
 
     i_, j_, pi_, vi_, ti_, pj_, vj_, tj_ = i, j, pi, vi, ti, pj, vj, tj
     if pair is None or debug is not None or cfg.yield_fork != "every" or not _YIELD_TWO_PASS:
-        y, ti_e, tj_e, dbg = meets(slice(None))
+        y, ti_e, tj_e, dbg = meets(slice(None), prune=debug is None)
         if debug is not None:  # one row per (pair, path); ``pair``: its pair (None: one each)
             debug.update(dbg, pair=pair)
     else:
