@@ -679,9 +679,13 @@ def _wrap_deg(a):
 
 def _scene_links(scenes) -> np.ndarray:
     """Per scene: does any lane carry a left / right neighbour link? (``any`` stops at the
-    first such lane: most scenes are decided by their first lanes)"""
-    return np.array([any(ln.left_neighbor is not None or ln.right_neighbor is not None
-                         for ln in s.lanes) for s in scenes], bool)
+    first such lane; the attribute reads and tests run in C: map / is_not)"""
+    left, right = operator.attrgetter("left_neighbor"), operator.attrgetter("right_neighbor")
+
+    def linked(side, lanes):
+        return any(map(operator.is_not, map(side, lanes), itertools.repeat(None)))
+
+    return np.array([linked(left, s.lanes) or linked(right, s.lanes) for s in scenes], bool)
 
 
 def _point_seg(px, py, ax, ay, bx, by, want_side=True):
