@@ -1146,10 +1146,10 @@ def _lanes(ch: _Chunk, cfg: SyntheticConfig, elig: np.ndarray, heading: np.ndarr
     final = np.zeros((na, K), bool)
     g2 = np.full((na, Tl, 2), -1, np.int64)
     # agents in buckets of similar lane counts: the [agents, steps, lanes] arrays stay small
-    # (a column an agent does not have is never in its closest set: the labels do not
-    # depend on the buckets)
+    # (a column an agent does not have is never in its closest set: the results do not
+    # depend on the buckets); most agents have one lane, a bucket of their own
     lo_k = 1
-    for hi_k in (2, 4, 8, 16, K):
+    for hi_k in (1, 2, 4, 8, 16, K):
         if hi_k < lo_k:
             continue
         sub = np.nonzero((cnt >= lo_k) & (cnt <= hi_k))[0]
@@ -1206,8 +1206,8 @@ def _lane_block(ch, cfg, D3, S3, colg, is_int, V, has_links, graph: _LaneGraph, 
     """Lane labels of a block of agents. ``D3 [n, K, Tl]`` distances to the agents' lane
     columns ``colg [n, K]`` (lanes before steps: reductions over the few lanes then run
     along the contiguous steps); ``f0``: index of t = 0 in the steps. Returns (labels [n, Tl]
-    before the skip fill-in is applied to, last_in [n, K], final [n, K], two nearest lanes
-    [n, Tl, 2])."""
+    before the skip fill-in is applied to, last_in [n, K], final [n, K], the two nearest lanes
+    of the closest set [n, Tl, 2], -1 where it holds fewer)."""
     big = np.float32(1e9)
     n, K, Tl = D3.shape
     colint = np.where(colg >= 0, is_int[np.maximum(colg, 0)], False)
@@ -1310,9 +1310,8 @@ def _lane_block(ch, cfg, D3, S3, colg, is_int, V, has_links, graph: _LaneGraph, 
             v = np.where(k1 == k, big, d2[:, k])
             k2[v < dk] = k
             np.minimum(dk, v, out=dk)
-        # the second's own distance: where every other column is big, argmin gives column
-        # 0, which may be the first one (then its distance is d1)
-        ok2 = np.where(k2 == k1, d1, dk) < big
+        # none: every other column is big (argmin's column 0 may then be the first one)
+        ok2 = (k2 != k1) & (dk < big)
         g2[..., 1] = np.where(ok2, np.take_along_axis(colg, k2, 1), -1)
     return lab, last_in, final, g2
 
