@@ -637,6 +637,13 @@ def _runs(lab: np.ndarray):
     return rs, cs, ce, lab[rs, cs]
 
 
+def _unique(x: np.ndarray) -> np.ndarray:
+    """``np.unique(x)`` (sorted distinct values) of an integer array, by a sort: numpy 2's
+    hash-based unique takes about four times as long on these sizes."""
+    s = np.sort(x)
+    return s[np.concatenate([[True], s[1:] != s[:-1]])] if len(s) else s
+
+
 def _cross_groups(gl: np.ndarray, gr: np.ndarray, n_groups: int):
     """All (left, right) index pairs with the same group id. ``gr`` must be sorted."""
     cr = np.bincount(gr, minlength=n_groups)
@@ -672,9 +679,13 @@ def _wrap_deg(a):
 
 def _scene_links(scenes) -> np.ndarray:
     """Per scene: does any lane carry a left / right neighbour link? (``any`` stops at the
-    first such lane: most scenes are decided by their first lanes)"""
-    return np.array([any(ln.left_neighbor is not None or ln.right_neighbor is not None
-                         for ln in s.lanes) for s in scenes], bool)
+    first such lane; the attribute reads and tests run in C: map / is_not)"""
+    left, right = operator.attrgetter("left_neighbor"), operator.attrgetter("right_neighbor")
+
+    def linked(side, lanes):
+        return any(map(operator.is_not, map(side, lanes), itertools.repeat(None)))
+
+    return np.array([linked(left, s.lanes) or linked(right, s.lanes) for s in scenes], bool)
 
 
 def _point_seg(px, py, ax, ay, bx, by, want_side=True):
@@ -1135,10 +1146,10 @@ def _lanes(ch: _Chunk, cfg: SyntheticConfig, elig: np.ndarray, heading: np.ndarr
     final = np.zeros((na, K), bool)
     g2 = np.full((na, Tl, 2), -1, np.int64)
     # agents in buckets of similar lane counts: the [agents, steps, lanes] arrays stay small
-    # (a column an agent does not have is never in its closest set: the labels do not
-    # depend on the buckets)
+    # (a column an agent does not have is never in its closest set: the results do not
+    # depend on the buckets); most agents have one lane, a bucket of their own
     lo_k = 1
-    for hi_k in (2, 4, 8, 16, K):
+    for hi_k in (1, 2, 4, 8, 16, K):
         if hi_k < lo_k:
             continue
         sub = np.nonzero((cnt >= lo_k) & (cnt <= hi_k))[0]
@@ -1195,8 +1206,8 @@ def _lane_block(ch, cfg, D3, S3, colg, is_int, V, has_links, graph: _LaneGraph, 
     """Lane labels of a block of agents. ``D3 [n, K, Tl]`` distances to the agents' lane
     columns ``colg [n, K]`` (lanes before steps: reductions over the few lanes then run
     along the contiguous steps); ``f0``: index of t = 0 in the steps. Returns (labels [n, Tl]
-    before the skip fill-in is applied to, last_in [n, K], final [n, K], two nearest lanes
-    [n, Tl, 2])."""
+    before the skip fill-in is applied to, last_in [n, K], final [n, K], the two nearest lanes
+    of the closest set [n, Tl, 2], -1 where it holds fewer)."""
     big = np.float32(1e9)
     n, K, Tl = D3.shape
     colint = np.where(colg >= 0, is_int[np.maximum(colg, 0)], False)
@@ -1222,7 +1233,7 @@ def _lane_block(ch, cfg, D3, S3, colg, is_int, V, has_links, graph: _LaneGraph, 
     chr_ = np.zeros((n, Tl), bool)
     if need.any():
         involved = ((before | after) & need[:, None, :]).any(2)  # [n, K]
-        rel = _lane_relations(graph, np.unique(colg[involved & (colg >= 0)]))
+        rel = _lane_relations(graph, _unique(colg[involved & (colg >= 0)]))
         big_l = np.int64(len(graph.lanes) + 1)
         valid_q = involved[:, :, None] & involved[:, None, :] & ~np.eye(K, dtype=bool)[None]
         qa, qk, qk2 = np.nonzero(valid_q)
@@ -1282,18 +1293,26 @@ def _lane_block(ch, cfg, D3, S3, colg, is_int, V, has_links, graph: _LaneGraph, 
     ar = np.arange(n)
     final = fut[ar, :, lastv]
     d2 = np.where(in_set & ~far[:, None, :], D3, big)
-    o1 = d2.argmin(1)  # [n, Tl]
+    # the nearest column per step and the next one (argmin over the columns, then again with
+    # the first set to big), in passes over the few columns: strict < keeps argmin's choice,
+    # the first of equal distances (an argmin over a middle axis copies the array first)
+    k1 = np.zeros((n, Tl), np.int64)
+    d1 = d2[:, 0].copy()
+    for k in range(1, K):
+        k1[d2[:, k] < d1] = k
+        np.minimum(d1, d2[:, k], out=d1)
+    g2 = np.full((n, Tl, 2), -1, np.int64)
+    g2[..., 0] = np.where(d1 < big, np.take_along_axis(colg, k1, 1), -1)
     if K >= 2:
-        d2b = d2.copy()
-        d2b[ar[:, None], o1, tt[None, :]] = big
-        o2 = np.stack([o1, d2b.argmin(1)], -1)
-    else:
-        o2 = np.stack([o1, o1], -1)
-    g2 = colg[ar[:, None, None], o2]
-    ok2 = d2[ar[:, None, None], o2, tt[None, :, None]] < big
-    if K < 2:
-        ok2[..., 1] = False
-    g2 = np.where(ok2, g2, -1)
+        k2 = np.zeros((n, Tl), np.int64)
+        dk = np.where(k1 == 0, big, d2[:, 0])
+        for k in range(1, K):
+            v = np.where(k1 == k, big, d2[:, k])
+            k2[v < dk] = k
+            np.minimum(dk, v, out=dk)
+        # none: every other column is big (argmin's column 0 may then be the first one)
+        ok2 = (k2 != k1) & (dk < big)
+        g2[..., 1] = np.where(ok2, np.take_along_axis(colg, k2, 1), -1)
     return lab, last_in, final, g2
 
 
@@ -1320,7 +1339,7 @@ def _lane_change_at_end(cfg, lab, D3, colg, V, w, graph: _LaneGraph):
         return
     g1, g2 = colg[ar, k1], colg[ar, k2]
     cand &= (g1 >= 0) & (g2 >= 0)
-    rel = _lane_relations(graph, np.unique(g1[cand]))
+    rel = _lane_relations(graph, _unique(g1[cand]))
     if not len(rel["keys"]):
         return
     q = g1 * np.int64(len(graph.lanes) + 1) + g2
@@ -1376,13 +1395,13 @@ class _LaneGraph:
         """``[len(gs), D]`` successors / predecessors of lanes ``gs`` (padded with -1)."""
         gs = np.asarray(gs, np.int64)
         have = self._have[kind]
-        miss = np.unique(gs[~have[gs]])
+        miss = _unique(gs[~have[gs]])
         if len(miss):
-            lanes = self.lanes
-            tup = [getattr(lanes[g], kind) for g in miss.tolist()]
+            # attribute reads and flattening in C (map / chain), not per lane in Python
+            tup = list(map(operator.attrgetter(kind), map(self.lanes.__getitem__, miss.tolist())))
             cnt = np.fromiter(map(len, tup), np.int64, len(tup))
             owners = np.repeat(miss, cnt)
-            tgt = self._resolve(owners, [x for t in tup for x in t])
+            tgt = self._resolve(owners, list(itertools.chain.from_iterable(tup)))
             found = tgt >= 0
             fo = owners[found]
             rank = np.arange(len(fo)) - np.searchsorted(fo, fo)  # order within the lane
@@ -1400,13 +1419,13 @@ class _LaneGraph:
         """``[len(gs), 2]`` (left, right) neighbours of lanes ``gs``, -1 for none."""
         gs = np.asarray(gs, np.int64)
         have = self._have["sides"]
-        miss = np.unique(gs[~have[gs]])
+        miss = _unique(gs[~have[gs]])
         if len(miss):
-            lanes = self.lanes
-            ml = miss.tolist()
-            ids = [lanes[g].left_neighbor for g in ml] + [lanes[g].right_neighbor for g in ml]
+            got = list(map(self.lanes.__getitem__, miss.tolist()))
+            ids = list(map(operator.attrgetter("left_neighbor"), got))
+            ids += map(operator.attrgetter("right_neighbor"), got)
             r = self._resolve(np.concatenate([miss, miss]), ids)
-            self._sides[miss, 0], self._sides[miss, 1] = r[: len(ml)], r[len(ml):]
+            self._sides[miss, 0], self._sides[miss, 1] = r[: len(got)], r[len(got):]
             have[miss] = True
         return self._sides[gs]
 
@@ -1524,7 +1543,7 @@ def _follow(ch: _Chunk, cfg: SyntheticConfig, pairs, heading: np.ndarray, lane):
             # successors of the target's last lanes
             sp = lane["succ_pad"]
             sr, sc_ = np.nonzero(sp >= 0)
-            skey = np.unique(sr * big_l + sp[sr, sc_])
+            skey = _unique(sr * big_l + sp[sr, sc_])
             hit = np.zeros(len(pp), bool)
             for c2 in (0, 1):
                 g = gj[:, c2]
@@ -1743,7 +1762,9 @@ def _extensions(ch: _Chunk, cfg: SyntheticConfig, lane, agents: np.ndarray, forw
     rows_a = cand[sub]
     own = None
     if fan:  # one row per chain, plus an empty one for each agent without a chain, by agent
-        bare = np.setdiff1d(np.arange(n), rows_a)
+        bare = np.ones(n, bool)
+        bare[rows_a] = False
+        bare = np.flatnonzero(bare)  # agents without a chain
         own_all = np.concatenate([rows_a, bare])
         order = np.argsort(own_all, kind="stable")
         own = own_all[order]
@@ -1894,9 +1915,6 @@ def _crossings(blocks_a, blocks_b, na: int, nb: int):
     q, ba, bb = np.nonzero(over)
     if not len(q):
         return ca, cb
-    ar = np.arange(_BLOCK)
-    ia = ba[:, None] * _BLOCK + ar[None, :]  # [M, blk]
-    ib = bb[:, None] * _BLOCK + ar[None, :]
     SA, SB = pka[q, ba], pkb[q, bb]  # [M, blk, 5]
     A0, A1 = SA[:, :, None, 0:2], SA[:, :, None, 2:4]
     C0, C1 = SB[:, None, :, 0:2], SB[:, None, :, 2:4]
@@ -1904,22 +1922,24 @@ def _crossings(blocks_a, blocks_b, na: int, nb: int):
     def orient(ax, ay, bx, by, cx, cy):
         return (bx - ax) * (cy - ay) - (by - ay) * (cx - ax)
 
+    # b's ends on either side of segment a, for every segment pair of the blocks; a's ends
+    # on either side of b only where that holds (the same values, on the few such pairs)
     o1 = orient(A0[..., 0], A0[..., 1], A1[..., 0], A1[..., 1], C0[..., 0], C0[..., 1])
     o2 = orient(A0[..., 0], A0[..., 1], A1[..., 0], A1[..., 1], C1[..., 0], C1[..., 1])
-    o3 = orient(C0[..., 0], C0[..., 1], C1[..., 0], C1[..., 1], A0[..., 0], A0[..., 1])
-    o4 = orient(C0[..., 0], C0[..., 1], C1[..., 0], C1[..., 1], A1[..., 0], A1[..., 1])
-    cross = ((o1 * o2 < 0) & (o3 * o4 < 0) & (SA[:, :, None, 4] > 0)
-             & (SB[:, None, :, 4] > 0))
-    xa, xb = cross.any(2), cross.any(1)  # [M, blk]
-    na_, nb_ = ca.shape[1], cb.shape[1]
-    qa, ka = np.nonzero(xa)
-    sa_ = ia[qa, ka]
-    m = sa_ < na_
-    ca[q[qa][m], sa_[m]] = True
-    qb, kb = np.nonzero(xb)
-    sb_ = ib[qb, kb]
-    m = sb_ < nb_
-    cb[q[qb][m], sb_[m]] = True
+    m, ka, kb = np.nonzero((o1 * o2 < 0) & (SA[:, :, None, 4] > 0) & (SB[:, None, :, 4] > 0))
+    a0, a1 = SA[m, ka, 0:2], SA[m, ka, 2:4]
+    c0, c1 = SB[m, kb, 0:2], SB[m, kb, 2:4]
+    o3 = orient(c0[:, 0], c0[:, 1], c1[:, 0], c1[:, 1], a0[:, 0], a0[:, 1])
+    o4 = orient(c0[:, 0], c0[:, 1], c1[:, 0], c1[:, 1], a1[:, 0], a1[:, 1])
+    x = o3 * o4 < 0
+    m, ka, kb = m[x], ka[x], kb[x]
+    sa_ = ba[m] * _BLOCK + ka  # the crossing segments' indices (padding: beyond the last)
+    ok = sa_ < ca.shape[1]
+    ca[q[m][ok], sa_[ok]] = True
+    sb_ = bb[m] * _BLOCK + kb
+    ok = sb_ < cb.shape[1]
+    cb[q[m][ok], sb_[ok]] = True
+    return ca, cb
     return ca, cb
 
 
@@ -1955,12 +1975,12 @@ def _yield(ch: _Chunk, cfg: SyntheticConfig, pairs, speed: np.ndarray, lane=None
         return empty
     i, j = i[ok], j[ok]
     # per agent extensions (computed once per agent)
-    ui = np.unique(i)
-    uj = np.unique(j)
+    ui = _unique(i)
+    uj = _unique(j)
     fan = cfg.yield_fork != "stop" and lane is not None
     # forward extensions: the other's (to its fork), and the target's: the same, or with
     # fan one path per way on, each pair repeated per path of its target (``pair``)
-    ua = uj if fan else np.union1d(ui, uj)
+    ua = uj if fan else _unique(np.concatenate([ui, uj]))
     fP, fT, fO = _extensions(ch, cfg, lane, ua, True, speed, heading)
     bP, bT, bO = _extensions(ch, cfg, lane, uj, False, speed, heading)
     rja = np.searchsorted(ua, j)
@@ -2009,43 +2029,31 @@ def _yield(ch: _Chunk, cfg: SyntheticConfig, pairs, speed: np.ndarray, lane=None
     if pair is not None:
         pair = pair[ok]
 
-    def meets(sel):
+    def arclen(p, v, e):
+        seg = np.sqrt(((p[:, 1:] - p[:, :-1]) ** 2).sum(-1))
+        seg = np.where(v[:, 1:] & v[:, :-1], seg, 0.0)
+        cum = np.concatenate([np.zeros((len(p), 1)), np.cumsum(seg, 1)], 1)
+        return cum[np.arange(len(p)), e]
+
+    def meets(sel, prune: bool = True):
         """The tests below on rows ``sel`` (each row on its own): Yield per row, the
-        target's and the other's arrival steps, and the intermediate values."""
+        target's and the other's arrival steps, and the intermediate values. The target's
+        tests come first; with ``prune`` the other's run only on the rows that pass them
+        (the others cannot yield; their other's values are left at 0 / False)."""
         i, j, pi, vi, ti, pj, vj, tj = (x[sel] for x in (i_, j_, pi_, vi_, ti_, pj_, vj_, tj_))
+        Q = len(i)
+        ar = np.arange(Q)
         # which points lie in the shared area: within the buffer of the other's path, or where
         # a segment crosses it (exact tests, only on blocks of segments whose boxes are near)
         bi, bj = _seg_blocks(pi, vi), _seg_blocks(pj, vj)
         ci, cj = _crossings(bi, bj, pi.shape[1], pj.shape[1])
         in_i = _near_path(pi, vi, bj, b)
         in_i[:, 1:] |= ci
-        in_j = _near_path(pj, vj, bi, b)
-        in_j[:, 1:] |= cj
-        has_i, has_j = in_i.any(1), in_j.any(1)
+        has_i = in_i.any(1)
         ei = np.argmax(in_i, 1)  # first point in the shared area
-        ej = np.argmax(in_j, 1)
-        Q = len(i)
-        ar = np.arange(Q)
-        ti_e, tj_e = ti[ar, ei], tj[ar, ej]  # window steps (extrapolated outside the window)
-        gap_ok = (ti_e - tj_e) * dt > cfg.yield_time_gap
+        ti_e = ti[ar, ei]  # window step (extrapolated outside the window)
         future = ti_e > t0
-
-        def arclen(p, v, e):
-            seg = np.sqrt(((p[:, 1:] - p[:, :-1]) ** 2).sum(-1))
-            seg = np.where(v[:, 1:] & v[:, :-1], seg, 0.0)
-            cum = np.concatenate([np.zeros((len(p), 1)), np.cumsum(seg, 1)], 1)
-            return cum[np.arange(len(p)), e]
-
-        pre_ok = (arclen(pi, vi, ei) > cfg.yield_prefix) & (arclen(pj, vj, ej) > cfg.yield_prefix)
-        # the other's first point is far from the target's approach (segments before ei)
-        fj = np.argmax(vj, 1)
-        pf = pj[ar, fj]
-        dstart, _ = _point_seg(pf[:, None, 0], pf[:, None, 1], pi[:, :-1, 0], pi[:, :-1, 1],
-                               pi[:, 1:, 0], pi[:, 1:, 1], False)
-        dstart = np.where(vi[:, 1:] & vi[:, :-1] & vj[ar, fj][:, None], dstart, big)
-        before_e = np.arange(pi.shape[1] - 1)[None, :] < ei[:, None]
-        dstart = np.where(before_e, dstart, big).min(1)
-        init_ok = dstart > cfg.yield_initial_distance
+        pre_i = arclen(pi, vi, ei) > cfg.yield_prefix
         # the target slows on its approach (window steps before it reaches the area)
         W = window_steps(cfg.yield_slow_window, dt)
         se = np.minimum(np.ceil(ti_e), T - 1).astype(np.int64)
@@ -2060,7 +2068,31 @@ def _yield(ch: _Chunk, cfg: SyntheticConfig, pairs, speed: np.ndarray, lane=None
         # at most yield_wait_lag after the other reaches the area (the first step within
         # yield_stop_speed of that least speed, so that jitter while stopped cannot move it)
         slowest = np.argmax(win & (v <= vmin[:, None] + cfg.yield_stop_speed), 1)
-        wait_ok = slowest <= tj_e + cfg.yield_wait_lag / dt
+        # the other's tests, on the rows still in question
+        o = np.nonzero(has_i & future & pre_i & slow_ok)[0] if prune else ar
+        has_j, pre_j, gap_ok, init_ok, wait_ok = (np.zeros(Q, bool) for _ in range(5))
+        tj_e, dstart = np.zeros(Q), np.zeros(Q, pi.dtype)
+        if len(o):
+            pio, vio, pjo, vjo, eio = pi[o], vi[o], pj[o], vj[o], ei[o]
+            in_j = _near_path(pjo, vjo, tuple(x[o] for x in bi), b)
+            in_j[:, 1:] |= cj[o]
+            has_j[o] = in_j.any(1)
+            ej = np.argmax(in_j, 1)
+            tj_e[o] = tj[o, ej]
+            gap_ok[o] = (ti_e[o] - tj_e[o]) * dt > cfg.yield_time_gap
+            pre_j[o] = arclen(pjo, vjo, ej) > cfg.yield_prefix
+            # the other's first point is far from the target's approach (segments before ei)
+            ao = np.arange(len(o))
+            fj = np.argmax(vjo, 1)
+            pf = pjo[ao, fj]
+            ds, _ = _point_seg(pf[:, None, 0], pf[:, None, 1], pio[:, :-1, 0], pio[:, :-1, 1],
+                               pio[:, 1:, 0], pio[:, 1:, 1], False)
+            ds = np.where(vio[:, 1:] & vio[:, :-1] & vjo[ao, fj][:, None], ds, big)
+            before_e = np.arange(pi.shape[1] - 1)[None, :] < eio[:, None]
+            dstart[o] = np.where(before_e, ds, big).min(1)
+            init_ok[o] = dstart[o] > cfg.yield_initial_distance
+            wait_ok[o] = slowest[o] <= tj_e[o] + cfg.yield_wait_lag / dt
+        pre_ok = pre_i & pre_j
         y = has_i & has_j & gap_ok & future & pre_ok & init_ok & slow_ok & wait_ok
         return y, ti_e, tj_e, dict(i=i, j=j, has_i=has_i, has_j=has_j, si=ti_e, sj=tj_e,
                                    gap_ok=gap_ok, future=future, pre_ok=pre_ok,
@@ -2069,7 +2101,7 @@ def _yield(ch: _Chunk, cfg: SyntheticConfig, pairs, speed: np.ndarray, lane=None
 
     i_, j_, pi_, vi_, ti_, pj_, vj_, tj_ = i, j, pi, vi, ti, pj, vj, tj
     if pair is None or debug is not None or cfg.yield_fork != "every" or not _YIELD_TWO_PASS:
-        y, ti_e, tj_e, dbg = meets(slice(None))
+        y, ti_e, tj_e, dbg = meets(slice(None), prune=debug is None)
         if debug is not None:  # one row per (pair, path); ``pair``: its pair (None: one each)
             debug.update(dbg, pair=pair)
     else:
