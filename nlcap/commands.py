@@ -155,6 +155,7 @@ def cmd_demo(a: argparse.Namespace) -> int:
     s = _simulate(data, a.scenes, a.seed, a.workers, overwrite=True, progress=a.progress)
     print(json.dumps(_brief(s)))
     ds = open_dataset(data)
+    _demo_needs_train_and_test(ds, a.scenes, a.seed)
     kinds = _scene_kinds(ds)
     picks, seen = [], set()
     for i, k in enumerate(kinds):
@@ -208,6 +209,23 @@ def cmd_demo(a: argparse.Namespace) -> int:
     print(f"done in {time.perf_counter() - t0:.0f} s; outputs in {out}/ (table.json, *.png, "
           f"run folders)")
     return 0
+
+
+def _demo_needs_train_and_test(ds, scenes: int, seed: int) -> None:
+    """The split keeps each simulation chunk whole (nlcap.splits): a few chunks can leave
+    the training or the test split empty, and the demo needs both."""
+    from .splits import split_group
+    from .train import split_indices
+
+    n = {k: len(v) for k, v in split_indices(ds).items()}
+    if n["train"] and n["test"]:
+        return
+    chunks = len({split_group(x) for x in ds.column("scenario_id")})
+    raise CommandError(
+        f"{scenes} scenes at seed {seed} are {chunks} simulation chunk(s), and the split keeps "
+        f"a chunk whole: train {n['train']} / val {n['val']} / test {n['test']} scenes; the "
+        "demo needs training and test scenes: pass more --scenes (the default 1500 makes 13 "
+        "chunks) or another --seed (e.g. --scenes 240 --seed 10: two chunks, one of each)")
 
 
 def _demo_table(ds, run: Path, run_nat: Path, run_lstm: Path, captions: str, seed: int

@@ -54,7 +54,9 @@ def test_simulate_cli_writes_dataset(tmp_path):
 def test_demo_runs_every_stage_on_a_tiny_budget(tmp_path):
     """The main job end to end (both vocabularies, the baseline, the table, the samples)."""
     out = tmp_path / "demo"
-    r = run("demo", "--out", str(out), "--scenes", "120", "--epochs", "1", "--no-progress")
+    # two simulation chunks at seed 10: one trains, one tests (the split keeps chunks whole)
+    r = run("demo", "--out", str(out), "--scenes", "240", "--seed", "10", "--epochs", "1",
+            "--no-progress")
     assert r.returncode == 0, r.stderr[-3000:]
     assert "[9/9" in r.stdout and "BLEU" in r.stdout
     rows = json.loads((out / "table.json").read_text())["rows"]
@@ -63,3 +65,14 @@ def test_demo_runs_every_stage_on_a_tiny_budget(tmp_path):
     assert "bleu" in rows[3] and "token_recall@6" in rows[2]
     for png in ("scenes.png", "sample_synthetic.png", "sample_natural.png", "sample_edited.png"):
         assert (out / png).stat().st_size > 0, png
+
+
+def test_demo_refuses_a_split_without_test_scenes(sim_dataset):
+    """60 scenes at SUMO seed 3 are two chunks, one in train and one in val: no test scene,
+    so the demo stops with the numbers and what to pass instead."""
+    from nlcap.cli import CommandError
+    from nlcap.commands import _demo_needs_train_and_test
+    from nlcap.data import load_scenes
+
+    with pytest.raises(CommandError, match=r"2 simulation chunk\(s\).*train 30 / val 30 / test 0"):
+        _demo_needs_train_and_test(load_scenes(sim_dataset), 60, 3)
