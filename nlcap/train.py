@@ -645,9 +645,11 @@ def validate(model, cache: ArrayCache, cfg: TrainConfig, device: str | None = No
     for k in range(0, len(cache), 64):
         b = cache.batch(list(range(k, min(len(cache), k + 64)))).to(dev)
         out = model(b, cfg.n_samples, generator=g)
-        v = L.min_ade_joint(out.trajectories, b.future, b.future_valid, b.agent_mask)
-        tot += float(v) * len(b.past)
-        n += len(b.past)
+        # the mean over scenes with a valid future (as min_ade_joint's, but over all batches)
+        ade, count = L.joint_ade(out.trajectories, b.future, b.future_valid, b.agent_mask)
+        ok = count > 0
+        tot += float(ade.amin(dim=1)[ok].sum())
+        n += int(ok.sum())
     model.train()
     return tot / max(n, 1)
 

@@ -99,6 +99,37 @@ def test_epoch_losses_are_means_over_the_batches_that_gave_them(tiny, tmp_path, 
     assert rec["disc"] == pytest.approx(np.mean(seen["disc"]), rel=1e-12)
 
 
+def test_validation_mean_is_over_scenes_with_a_future(tmp_path):
+    """validate() averages the min-of-N joint ADE over the scenes with a valid future, over
+    all its batches: a scene whose agents all leave at t = 0 does not count."""
+    from nlcap.model import losses as L
+    from nlcap.train import ArrayCache, make_model, validate
+
+    scenes = [make_scene(i, n_agents=2, n_past=8, n_future=12) for i in range(70)]
+    gone = scenes[3].valid.copy()
+    gone[:, 8:] = False
+    scenes[3] = scenes[3].replace(valid=gone)
+    write_scenes(scenes, tmp_path / "ds")
+    ds = load_scenes(tmp_path / "ds")
+    from nlcap.vocab.base import SyntheticVocabulary
+
+    cfg = TrainConfig(data=str(tmp_path / "ds"), out=str(tmp_path / "r"), decoder="lstm",
+                      seed=3)
+    model = make_model(cfg, SyntheticVocabulary(), None, 8, 12)
+    cache = ArrayCache(ds, range(70), model.config.batch_config(), None)
+    got = validate(model, cache, cfg)
+    model.eval()
+    g = torch.Generator().manual_seed(cfg.seed + 1)
+    per = []
+    with torch.no_grad():
+        for k in (0, 64):  # validate's batches of 64
+            b = cache.batch(list(range(k, min(70, k + 64))))
+            out = model(b, cfg.n_samples, generator=g)
+            ade, count = L.joint_ade(out.trajectories, b.future, b.future_valid, b.agent_mask)
+            per += ade.amin(1)[count > 0].tolist()
+    assert len(per) == 69 and got == pytest.approx(np.mean(per), rel=1e-6)
+
+
 def test_every_rank_gets_the_same_number_of_rows():
     from nlcap.train import rank_rows
 
