@@ -479,7 +479,8 @@ def train(cfg: TrainConfig, resume: bool = False) -> dict[str, Any]:
     pool = list(range(len(ds))) if cfg.train_split == "all" else splits["train"]
     train_idx = pool[: cfg.max_train_scenes] if cfg.max_train_scenes else pool
     if not train_idx:
-        raise ValueError(f"{cfg.data}: no training scenes (the split is by scenario id hash)")
+        raise ValueError(f"{cfg.data}: no training scenes (the split keeps each split group "
+                         "whole, nlcap.splits: a dataset of one SUMO chunk may hold none)")
     bcfg = model.config.batch_config() if hasattr(model.config, "batch_config") else BatchConfig()
     uses_lang = model.config.uses_language
     tokens = TokenSource(ds, vocab, model.config.max_tokens, bcfg.max_agents, cfg.captions) \
@@ -512,9 +513,13 @@ def train(cfg: TrainConfig, resume: bool = False) -> dict[str, Any]:
         from .model import NlcapModel
 
         state = json.loads(state_json.read_text())
-        loaded = NlcapModel.from_pretrained(out / "checkpoint")
-        model.load_state_dict(loaded.state_dict())
+        ck, ck_old = out / "checkpoint", out / ".checkpoint.old"
+        if not ck.exists() and ck_old.exists():  # stopped between _atomic_dir's two renames
+            os.replace(ck_old, ck)
         ts = torch.load(out / "trainer_state.pt", weights_only=True)
+        _check_saved_epochs(out, state, ts)
+        loaded = NlcapModel.from_pretrained(ck)
+        model.load_state_dict(loaded.state_dict())
         opt_g.load_state_dict(ts["opt_g"])
         opt_d.load_state_dict(ts["opt_d"])
         torch.set_rng_state(ts["torch_rng"])
@@ -654,14 +659,38 @@ def validate(model, cache: ArrayCache, cfg: TrainConfig, device: str | None = No
     return tot / max(n, 1)
 
 
+#: in ``RUN/checkpoint/``: the epoch its weights end (checked against the trainer state)
+EPOCH_FILE = "trainer_epoch.txt"
+
+
+def _check_saved_epochs(out: Path, state: dict, ts: dict) -> None:
+    """The three parts of a checkpoint are written one after the other; a run stopped in
+    between holds parts of two epochs, and resuming it would train from a mix. Refuse it,
+    naming each part's epoch (runs saved before the epochs were stamped pass)."""
+    got = {"trainer_state.json": state.get("epoch"), "trainer_state.pt": ts.get("epoch")}
+    f = out / "checkpoint" / EPOCH_FILE
+    if f.exists():
+        got[f"checkpoint/{EPOCH_FILE}"] = int(f.read_text().strip())
+    known = {k: v for k, v in got.items() if v is not None}
+    if len(set(known.values())) > 1:
+        parts = ", ".join(f"{k} epoch {v}" for k, v in known.items())
+        raise ValueError(f"{out}: the run stopped while saving a checkpoint ({parts}); "
+                         "its parts disagree, so it cannot resume: train it again")
+
+
 def save_checkpoint(out: Path, model, opt_g, opt_d, state: dict) -> None:
     from transformers.utils import logging as tl
 
     tl.disable_progress_bar()
-    _atomic_dir(out / "checkpoint", lambda d: model.save_pretrained(d))
+
+    def write(d: Path) -> None:
+        model.save_pretrained(d)
+        (d / EPOCH_FILE).write_text(f"{state['epoch']}\n")
+
+    _atomic_dir(out / "checkpoint", write)
     tmp = out / ".trainer_state.pt.tmp"
     rng = {"opt_g": opt_g.state_dict(), "opt_d": opt_d.state_dict(),
-           "torch_rng": torch.get_rng_state()}
+           "torch_rng": torch.get_rng_state(), "epoch": state["epoch"]}
     if torch.cuda.is_available() and torch.cuda.is_initialized():
         rng["cuda_rng"] = torch.cuda.get_rng_state_all()  # the noise of a CUDA run
     torch.save(rng, tmp)

@@ -1,4 +1,5 @@
 import json
+import os
 
 import numpy as np
 import pytest
@@ -141,6 +142,24 @@ def test_every_rank_gets_the_same_number_of_rows():
             assert set(np.concatenate(parts)) == set(order)  # every row, a few twice
             assert sum(map(len, parts)) - n < world
     assert np.array_equal(rank_rows(np.arange(5), 0, 1), np.arange(5))
+
+
+def test_resume_refuses_a_checkpoint_of_two_epochs_and_recovers_a_renamed_one(tiny, tmp_path):
+    import shutil
+
+    run = tmp_path / "a"
+    train(_cfg(tiny, run, epochs=1))
+    assert (run / "checkpoint" / "trainer_epoch.txt").read_text() == "1\n"
+    # stopped between _atomic_dir's two renames: only .checkpoint.old is there
+    shutil.copytree(run, tmp_path / "b")
+    os.replace(tmp_path / "b" / "checkpoint", tmp_path / "b" / ".checkpoint.old")
+    assert train(_cfg(tiny, tmp_path / "b"), resume=True)["epoch"] == 2
+    # stopped after the weights of epoch 2 were written, before the trainer state
+    (run / "checkpoint" / "trainer_epoch.txt").write_text("2\n")
+    with pytest.raises(ValueError, match=r"stopped while saving a checkpoint \(trainer_state"
+                                         r".json epoch 1, trainer_state.pt epoch 1, "
+                                         r"checkpoint/trainer_epoch.txt epoch 2\)"):
+        train(_cfg(tiny, run), resume=True)
 
 
 def test_refuses_to_overwrite_a_run(tiny, tmp_path):
