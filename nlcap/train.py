@@ -29,7 +29,7 @@ import numpy as np
 import torch
 
 from .data import Batch, BatchConfig, SceneDataset, collate, gc_paused, load_scenes
-from .splits import SPLITS, _group_split, split_group, split_of  # noqa: F401 (re-exported)
+from .splits import SPLITS, split_group, split_of  # noqa: F401 (split_group re-exported)
 
 
 # ----------------------------------------------------------------------------- config
@@ -132,14 +132,10 @@ class TrainConfig:
 
 
 def split_indices(ds: SceneDataset) -> dict[str, list[int]]:
+    """Row indices of ``ds`` per split (:func:`nlcap.splits.split_of` of each scenario id)."""
     out: dict[str, list[int]] = {s: [] for s in SPLITS}
-    memo: dict[str, str] = {}  # per group: a chunk's windows hash once
     for i, sid in enumerate(ds.column("scenario_id")):
-        g = split_group(sid)
-        sp = memo.get(g)
-        if sp is None:
-            sp = memo[g] = _group_split(g)
-        out[sp].append(i)
+        out[split_of(sid)].append(i)
     return out
 
 
