@@ -284,19 +284,16 @@ def test_split_keeps_a_recording_whole():
 def test_no_vehicle_second_is_in_two_splits(sim_dataset):
     """Windows of one SUMO chunk overlap in time and share vehicles: the split must not put
     a vehicle's same steps in two splits. The window-level hash (the rule before) does so on
-    this very dataset, so the check can fail."""
-    import hashlib
-    import re
+    this very dataset, so the check can fail. (Any two splits, not only train / test as
+    bench/split_leak.py counts.)"""
+    from conftest import load_bench
 
-    def window_hash(sid):
-        h = int.from_bytes(hashlib.sha256(sid.encode()).digest()[:8], "little") / 2**64
-        return "train" if h < 0.8 else ("val" if h < 0.9 else "test")
-
+    bench = load_bench("split_leak")
     ds = load_scenes(sim_dataset)
     steps = ds[0].n_steps
     wins = []
     for s in ds:
-        chunk, t = re.match(r"^(sumo-s\d+-c\d+)-v.+-t(\d+)$", s.scenario_id).groups()
+        chunk, t = bench.WINDOW.match(s.scenario_id).groups()
         wins.append((s.scenario_id, chunk, int(t), set(s.track_ids)))
 
     def leaks(rule):
@@ -307,7 +304,7 @@ def test_no_vehicle_second_is_in_two_splits(sim_dataset):
                     n += 1
         return n
 
-    assert leaks(window_hash) > 0
+    assert leaks(bench.window_rule) > 0
     assert leaks(split_of) == 0
 
 
