@@ -9,8 +9,10 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import json
+import math
 import sys
-from typing import Sequence
+from typing import Any, Sequence
 
 from . import __version__
 
@@ -30,6 +32,25 @@ class UsageError(Exception):
 
 class CommandError(Exception):
     """Bad input or a failing tool: exit code 1."""
+
+
+def dumps_json(obj: Any, **kw: Any) -> str:
+    """``json.dumps`` of results as strict JSON: NaN and infinities (a metric with nothing to
+    average, e.g. ``token_precision`` when every most likely sentence is empty) become
+    ``null``, which every JSON reader accepts (Python's bare ``NaN`` is not JSON)."""
+
+    def clean(o):
+        if isinstance(o, float):
+            return o if math.isfinite(o) else None
+        if isinstance(o, dict):
+            return {k: clean(v) for k, v in o.items()}
+        if isinstance(o, (list, tuple)):
+            return [clean(v) for v in o]
+        if type(o).__module__ == "numpy" and getattr(o, "ndim", None) == 0:  # numpy scalars
+            return clean(o.item())
+        return o
+
+    return json.dumps(clean(obj), allow_nan=False, **kw)
 
 
 def build_parser() -> argparse.ArgumentParser:

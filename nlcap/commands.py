@@ -8,7 +8,7 @@ import sys
 import time
 from pathlib import Path
 
-from .cli import CommandError, UsageError, nonneg_int, open_dataset, positive_int
+from .cli import CommandError, UsageError, dumps_json, nonneg_int, open_dataset, positive_int
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -101,7 +101,7 @@ def cmd_simulate(a: argparse.Namespace) -> int:
     b = _brief(s)
     b["seconds"] = s["seconds"]
     if a.json:
-        print(json.dumps(b, indent=1))
+        print(dumps_json(b, indent=1))
     else:
         print(f"wrote {b['scenes']} scenes ({b['agents']} agents) to {a.out} in "
               f"{s['seconds']:.1f} s; window kinds {b['window_kinds']} "
@@ -121,7 +121,7 @@ def cmd_info(a: argparse.Namespace) -> int:
             raise CommandError(str(e)) from None
         info["verified"] = True
     if a.json:
-        print(json.dumps(info, indent=1))
+        print(dumps_json(info, indent=1))
     else:
         for k, v in info.items():
             print(f"{k:12s} {v}")
@@ -153,7 +153,7 @@ def cmd_demo(a: argparse.Namespace) -> int:
     progress = [] if a.progress else ["--no-progress"]
     step(1, f"simulate {a.scenes} scenes with SUMO (seed {a.seed}) -> {data}")
     s = _simulate(data, a.scenes, a.seed, a.workers, overwrite=True, progress=a.progress)
-    print(json.dumps(_brief(s)))
+    print(dumps_json(_brief(s)))
     ds = open_dataset(data)
     _demo_needs_train_and_test(ds, a.scenes, a.seed)
     kinds = _scene_kinds(ds)
@@ -205,7 +205,7 @@ def cmd_demo(a: argparse.Namespace) -> int:
     _ok(nlcap(["sample", str(run), "--data", str(data), "--index", str(i), "-n", "3",
                "--seed", seed, "--description", "SlowDown Stop",
                "--plot", str(out / "sample_edited.png")]))
-    (out / "table.json").write_text(json.dumps({"rows": rows}, indent=1))
+    (out / "table.json").write_text(dumps_json({"rows": rows}, indent=1))
     print(f"done in {time.perf_counter() - t0:.0f} s; outputs in {out}/ (table.json, *.png, "
           f"run folders)")
     return 0

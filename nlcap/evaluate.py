@@ -33,6 +33,7 @@ import torch
 from . import metrics as M
 from .data import SceneDataset
 from .train import ArrayCache, TokenSource, split_indices
+from .vocab.base import UNK
 
 
 def horizons(dt: float, n_future: int) -> dict[str, int]:
@@ -85,7 +86,12 @@ def evaluate(ds: SceneDataset, model=None, *, split: str = "test", seed: int = 0
     # the passes that condition on the reference words draw from their own stream, so the
     # other metrics stay what they are without them
     g_ref = torch.Generator().manual_seed(seed + 1_000_003)
+    # the paper mode's jitter: one stream per quantity, so that a value does not depend on
+    # which others were computed (the most likely description's entropy, reported in every
+    # mode as entropy_paper_nats, draws from the seed's own stream, as it always has)
     rng = np.random.default_rng(seed)
+    rng_pad = np.random.default_rng([seed, 1])
+    rng_joint = np.random.default_rng([seed, 2])
     # entropies need N >= 2 samples, the paper's KDE N >= 3 (see nlcap.metrics)
     n_paper_ok = model is not None and n_samples >= 3
     ent_ok = model is not None and n_samples >= (3 if entropy_mode == "paper" else 2)
@@ -132,10 +138,12 @@ def evaluate(ds: SceneDataset, model=None, *, split: str = "test", seed: int = 0
             sel_pred = cond.trajectories.numpy()
             if ent_ok:
                 # the paper mode's jitter comes from the seeded stream (the kde mode draws none)
-                e_pad = M.sample_entropy(pad.trajectories.numpy(), hz["3s"], entropy_mode, rng)
+                e_pad = M.sample_entropy(pad.trajectories.numpy(), hz["3s"], entropy_mode,
+                                         rng_pad)
                 per["ent_pad"].append(e_pad[am])
                 # the N joint samples, each decoded from its own sampled sentence
-                per["ent_joint"].append(M.sample_entropy(pred, hz["3s"], entropy_mode, rng)[am])
+                per["ent_joint"].append(M.sample_entropy(pred, hz["3s"], entropy_mode,
+                                                         rng_joint)[am])
         described = None if b.tokens is None else b.has_tokens.numpy() & am
         if described is not None:
             per["ade3_desc"].append(ade3[described])
@@ -216,6 +224,11 @@ def evaluate(ds: SceneDataset, model=None, *, split: str = "test", seed: int = 0
         res["sampled_tokens_per_sentence"] = float(np.mean([len(x) for x in flat])) if flat \
             else float("nan")
         if model.config.vocab_kind == "natural":
+            # a generated <unk> (the captions' rare words are <unk> to the generator) is
+            # scored as a word that matches nothing; how often it is said:
+            said = [w for x in gen_words + flat for w in x]
+            res["generated_unk_fraction"] = (sum(w == UNK for w in said) / len(said)) if said \
+                else float("nan")
             b = M.corpus_bleu([" ".join(w) for w in gen_words],
                               [[" ".join(r) for r in rs] for rs in ref_all])
             res["bleu"], res["bleu_signature"] = b["bleu"], b["signature"]

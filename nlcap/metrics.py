@@ -18,7 +18,10 @@ Token recall
     tokens as often as they occur in both; ``mode="set"`` counts each distinct token once.
 
 BLEU
-    ``sacrebleu`` corpus BLEU, reported with its signature.
+    ``sacrebleu`` corpus BLEU over the vocabulary's own tokens (``tokenize="none"``: the
+    words are already tokens, so ``Agent#2`` stays one word instead of 13a's three,
+    ``Agent # 2``, which would give a wrong agent partial credit), with its signature. A
+    generated ``<unk>`` is one word that matches nothing.
 
 Entropy of the sampled futures (units named in the result)
     * ``"paper"``: the authors' computation — at each future step up to the horizon the N
@@ -47,6 +50,7 @@ KDE NLL (Trajectron++ style)
 
 from __future__ import annotations
 
+import warnings
 from collections import Counter
 from typing import Iterable, Sequence
 
@@ -54,6 +58,8 @@ import numpy as np
 
 CONVENTIONS = ("independent", "argoverse")
 ENTROPY_MODES = ("paper", "kde")
+#: the paper's sample count; the paper-mode entropy warns below it
+PAPER_ENTROPY_N = 6
 LN2 = float(np.log(2.0))
 
 
@@ -199,10 +205,15 @@ def content_word_recall(pred: Sequence[Sequence[str]], refs: Sequence[Sequence[S
     return (hit / total if total else float("nan")), total
 
 
-def corpus_bleu(hyps: Sequence[str], refs: Sequence[Sequence[str]]) -> dict:
-    """sacrebleu corpus BLEU. ``refs[i]`` are the references of hypothesis i (any count).
+def corpus_bleu(hyps: Sequence[str], refs: Sequence[Sequence[str]], tokenize: str = "none"
+                ) -> dict:
+    """sacrebleu corpus BLEU. ``refs[i]`` are the references of hypothesis i (any count),
+    each a string of space-separated tokens. ``tokenize`` is sacrebleu's: ``"none"`` (the
+    default) splits on spaces only, as fits tokens that a tokenizer has made already;
+    ``"13a"`` is sacrebleu's default for detokenized text.
 
-    Returns ``{"bleu", "signature", "n"}``. Hypotheses with fewer references than the most
+    Returns ``{"bleu", "signature", "n", "precisions"}`` (the 1- to 4-gram precisions, %).
+    Hypotheses with fewer references than the most
     get ``None`` in the missing reference streams, which sacrebleu reads as "no reference"
     (its signature then says ``nrefs:var``).
     """
@@ -216,9 +227,10 @@ def corpus_bleu(hyps: Sequence[str], refs: Sequence[Sequence[str]]) -> dict:
     if any(len(r) == 0 for r in refs):
         raise ValueError("every hypothesis needs at least one reference")
     streams = [[r[j] if j < len(r) else None for r in refs] for j in range(k)]
-    bleu = BLEU()
+    bleu = BLEU(tokenize=tokenize)
     res = bleu.corpus_score(list(hyps), streams)
-    return {"bleu": float(res.score), "signature": str(bleu.get_signature()), "n": len(hyps)}
+    return {"bleu": float(res.score), "signature": str(bleu.get_signature()), "n": len(hyps),
+            "precisions": [float(x) for x in res.precisions]}
 
 
 # ----------------------------------------------------------------------------- KDE
@@ -262,6 +274,10 @@ def sample_entropy(samples: np.ndarray, horizon: int, mode: str = "paper",
     if mode == "paper" and x.shape[-3] < 3:
         raise ValueError("the paper's entropy needs at least 3 samples per agent (two points "
                          "in 2-D give a singular KDE covariance)")
+    if mode == "paper" and x.shape[-3] < PAPER_ENTROPY_N:
+        warnings.warn(f"the paper's entropy with N = {x.shape[-3]} samples: below N = "
+                      f"{PAPER_ENTROPY_N} nearly singular KDE covariances of a few agents "
+                      "can decide the mean (see nlcap.metrics)", stacklevel=2)
     x = np.moveaxis(x, -2, -3)  # [..., T, N, 2]
     if mode == "paper":
         rng = rng or np.random.default_rng(0)

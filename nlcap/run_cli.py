@@ -3,12 +3,11 @@
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import time
 from pathlib import Path
 
-from .cli import CommandError, UsageError, open_dataset
+from .cli import CommandError, UsageError, dumps_json, open_dataset
 
 TABLE_ROWS = (("lstm", {"decoder": "lstm"}), ("mha", {"decoder": "mha"}),
               ("ours_no_attention", {"no_attention": True}),
@@ -99,7 +98,7 @@ def cmd_train(a: argparse.Namespace) -> int:
         state = train(cfg, resume=a.resume)
     except (ValueError, FileExistsError, FileNotFoundError) as e:
         raise CommandError(str(e)) from None
-    print(json.dumps({"run": cfg.out, "epochs": state["epoch"],
+    print(dumps_json({"run": cfg.out, "epochs": state["epoch"],
                       "seconds": round(time.perf_counter() - t, 1),
                       "last": state["history"][-1] if state["history"] else None}))
     return 0
@@ -124,7 +123,7 @@ def cmd_evaluate(a: argparse.Namespace) -> int:
         res = evaluate(ds, None, **kw) if a.run == "cv" else evaluate_run(a.run, ds, **kw)
     except (ValueError, FileNotFoundError) as e:
         raise CommandError(str(e)) from None
-    print(json.dumps(res, indent=1) if a.json else _pretty(res))
+    print(dumps_json(res, indent=1) if a.json else _pretty(res))
     return 0
 
 
@@ -201,7 +200,7 @@ def cmd_table(a: argparse.Namespace) -> int:
         raise CommandError(f"table: {e}") from None
     rows += [results[name] for name, _ in TABLE_ROWS]
     if a.json:
-        print(json.dumps({"rows": rows, "convention": "independent", "n_samples": 6},
+        print(dumps_json({"rows": rows, "convention": "independent", "n_samples": 6},
                          indent=1))
     else:
         print(format_table(rows))
@@ -256,7 +255,7 @@ def cmd_sample(a: argparse.Namespace) -> int:
         plot_samples(scene, pred, a.plot)
         res["plot"] = a.plot
     if a.json:
-        print(json.dumps(res))
+        print(dumps_json(res))
     else:
         for n, s in enumerate(res["samples"]):
             print(f"sample {n}: {s['sentence']}")

@@ -726,7 +726,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"nlcap train: error: {e}", file=sys.stderr)
         return 1
     if int(os.environ.get("RANK", "0")) == 0:
-        print(json.dumps({"epochs": state["epoch"], "seconds": round(time.perf_counter() - t, 1),
+        from .cli import dumps_json
+
+        print(dumps_json({"epochs": state["epoch"], "seconds": round(time.perf_counter() - t, 1),
                           "last": state["history"][-1] if state["history"] else None}))
     return 0
 

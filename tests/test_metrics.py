@@ -1,3 +1,6 @@
+import json
+import warnings
+
 import numpy as np
 import pytest
 from scipy.stats import gaussian_kde
@@ -165,3 +168,36 @@ def test_refusals_and_the_nll_floor():
     nll = M.kde_nll(same, np.zeros((2, 2)), np.ones(2, bool), 1)
     # the density of N(0, 0.01 I) at its mean: -ln(1 / (2 pi 0.01)) nats
     assert np.isclose(nll, -np.log(1 / (2 * np.pi * 0.01)))
+
+
+def test_bleu_keeps_agent_tokens_whole():
+    """The words are tokens already: Agent#3 for Agent#1 is a wrong word, not two right
+    pieces of one (sacrebleu's 13a would split it into Agent # 3)."""
+    refs = [["behind Agent#1 then turns left"]]
+    right = M.corpus_bleu(["behind Agent#1 then turns left"], refs)
+    assert right["bleu"] > 99 and "tok:none" in right["signature"]
+    hyp = ["behind Agent#3 then turns left"]
+    wrong = M.corpus_bleu(hyp, refs)
+    wrong13a = M.corpus_bleu(hyp, refs, tokenize="13a")
+    assert wrong["precisions"][0] == pytest.approx(100 * 4 / 5)  # Agent#3 is one wrong word
+    assert wrong13a["precisions"][0] == pytest.approx(100 * 6 / 7)  # 13a: Agent, # match
+    assert "tok:13a" in wrong13a["signature"]
+
+
+def test_paper_entropy_warns_below_six_samples():
+    x = np.random.default_rng(0).normal(size=(5, 4, 3, 2))
+    with pytest.warns(UserWarning, match="N = 4"):
+        M.sample_entropy(x, 2, "paper", np.random.default_rng(0))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        M.sample_entropy(np.random.default_rng(0).normal(size=(5, 6, 3, 2)), 2, "paper")
+        M.sample_entropy(x, 2, "kde")
+
+
+def test_json_output_is_strict():
+    from nlcap.cli import dumps_json
+
+    out = dumps_json({"a": float("nan"), "b": [1.5, float("inf"), np.float32(2.0)],
+                      "c": {"d": np.float64("nan"), "e": np.int64(3)}, "f": "NaN"})
+    assert json.loads(out, parse_constant=lambda c: pytest.fail(f"bare {c} in {out}")) == {
+        "a": None, "b": [1.5, None, 2.0], "c": {"d": None, "e": 3}, "f": "NaN"}

@@ -190,6 +190,9 @@ def test_language_model_trains_and_evaluates(tiny, tmp_path):
         assert np.isfinite(r["info_gain_bits"]) and np.isfinite(r["info_gain_joint_bits"])
     assert p0["entropy"] != p1["entropy"]
     assert p0["minFDE@3s"] == res["minFDE@3s"]  # the jitter draws nothing the samples use
+    # the paper entropy of the most likely description is one value whatever the mode: the
+    # pad and joint entropies draw their jitter from streams of their own
+    assert p0["entropy_paper_nats"] == res["entropy_paper_nats"]
     # too few samples for an entropy: the rest is still evaluated
     one = evaluate_run(run, ds, split="all", n_samples=1)
     assert np.isfinite(one["minFDE@3s"]) and one["n_samples"] == 1
@@ -489,6 +492,8 @@ def test_natural_training_reports_captions_and_takes_max_tokens(tiny, tiny_capti
     res = evaluate_run(str(tmp_path / "nat"), load_scenes(tiny), split="all",
                        captions=str(tiny_captions / "caps"))
     assert res["captions"]["captions_matched"] == 48 and np.isfinite(res["bleu"])
+    assert "tok:none" in res["bleu_signature"]
+    assert 0.0 <= res["generated_unk_fraction"] <= 1.0
 
 
 def test_captions_of_other_scenes_are_refused(tiny, tiny_captions, tmp_path):

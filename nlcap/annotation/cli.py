@@ -24,7 +24,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from ..cli import CommandError, UsageError, nonneg_int, open_dataset, positive_int
+from ..cli import CommandError, UsageError, dumps_json, nonneg_int, open_dataset, positive_int
 
 COLUMN = "descriptions"
 SUMMARY_KEY = "synthetic"
@@ -124,7 +124,7 @@ def cmd_annotate(a: argparse.Namespace) -> int:
     except DatasetError as e:
         raise CommandError(str(e)) from None
     if a.json:
-        print(json.dumps(stats, indent=1))
+        print(dumps_json(stats, indent=1))
     else:
         print(f"{a.dir}: {stats['trajectories']} trajectories in {stats['scenes']} scenes, "
               f"{stats['with_description']} described (avg {stats['avg_tokens']} tokens), "
@@ -190,7 +190,7 @@ def cmd_stats(a: argparse.Namespace) -> int:
     if a.plot is not None:
         plot_token_counts(stats, a.plot, f"{a.dir.name}: ground-truth token frequencies")
     if a.json:
-        print(json.dumps(stats, indent=1))
+        print(dumps_json(stats, indent=1))
         return 0
     for k in ("scenes", "trajectories", "with_description", "referring_to_agents",
               "avg_tokens", "vocab_size"):

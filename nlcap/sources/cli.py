@@ -11,12 +11,11 @@ report (``--report x.json`` or ``x.csv``). The summary always has read = convert
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import time
 from typing import Any
 
-from ..cli import CommandError, UsageError, nonneg_int, positive_int
+from ..cli import CommandError, UsageError, dumps_json, nonneg_int, positive_int
 from . import READERS, get_reader
 from .common import BadInput, BadItem, Window, convert
 
@@ -98,7 +97,7 @@ def run(args: argparse.Namespace) -> int:
     s["out"] = str(args.out)
     s["seconds"] = round(secs, 3)
     if args.json:
-        print(json.dumps(s, indent=1))
+        print(dumps_json(s, indent=1))
     else:
         kind = reader.item_kind
         print(f"{args.source}: read {s['read']} {kind}{'' if s['read'] == 1 else 's'}: "

@@ -12,7 +12,7 @@ import time
 from collections import Counter
 from pathlib import Path
 
-from ..cli import CommandError, UsageError, nonneg_int, positive_int
+from ..cli import CommandError, UsageError, dumps_json, nonneg_int, positive_int
 
 
 def register(sub) -> None:
@@ -99,7 +99,7 @@ def _help(p: argparse.ArgumentParser) -> int:
 
 def _print(obj: dict, as_json: bool, lines: list[str]) -> None:
     if as_json:
-        print(json.dumps(obj, indent=1, sort_keys=True))
+        print(dumps_json(obj, indent=1, sort_keys=True))
     else:
         print("\n".join(lines))
 
