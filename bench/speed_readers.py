@@ -50,11 +50,11 @@ def _read_rate(reader, path: Path, workers: int, options=None) -> tuple[float, i
 _LAST_CPU = [0.0]
 
 
-def _convert_rate(reader, path: Path, out: Path, workers: int) -> float:
+def _convert_rate(reader, path: Path, out: Path, workers: int, options=None) -> float:
     from nlcap.sources.common import convert
 
     t = time.perf_counter()
-    rep = convert(reader, path, out, workers=workers, overwrite=True)
+    rep = convert(reader, path, out, workers=workers, overwrite=True, options=options)
     return rep.read / (time.perf_counter() - t)
 
 
@@ -82,10 +82,14 @@ def run(quick: bool) -> dict[str, float]:
             d = tmp / "av1"
             _links(sorted(av1.glob("*.csv")), d, 50 if quick else 250)  # 1000 / 5000 sequences
             r = get_reader("argoverse1")
-            figures["argoverse1_sequences_per_s"], _ = _read_rate(r, d, 2)
-            figures["argoverse1_sequences_per_s_1worker"], _ = _read_rate(r, d, 1)
+            # every sample sequence, those off 10 Hz too (the reader refuses 6 of the 20 by
+            # default, after reading them whole)
+            keep = {"step_tolerance": float("inf")}
+            figures["argoverse1_sequences_per_s"], _ = _read_rate(r, d, 2, keep)
+            figures["argoverse1_sequences_per_s_1worker"], _ = _read_rate(r, d, 1, keep)
             figures["argoverse1_sequences_per_cpu_s"] = _LAST_CPU[0]
-            figures["argoverse1_convert_sequences_per_s"] = _convert_rate(r, d, tmp / "o1", 2)
+            figures["argoverse1_convert_sequences_per_s"] = _convert_rate(r, d, tmp / "o1", 2,
+                                                                          keep)
         else:
             print(f"speed_readers: {av1} absent, no argoverse1 figures", file=sys.stderr)
 

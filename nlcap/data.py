@@ -120,8 +120,16 @@ def scene_to_row(s: Scene) -> dict[str, Any]:
             }
             for ln in s.lanes
         ],
-        "meta": json.dumps(s.meta, sort_keys=True),
+        "meta": _meta_json(s),
     }
+
+
+def _meta_json(s: Scene) -> str:
+    try:
+        return json.dumps(s.meta, sort_keys=True)
+    except (TypeError, ValueError) as e:  # a reader let a non-JSON value into the meta
+        raise DatasetError(f"scene {s.scenario_id} (source {s.source}): its meta cannot be "
+                           f"stored as JSON ({e})") from None
 
 
 def _list_column(tb, name: str):

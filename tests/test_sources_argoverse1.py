@@ -41,8 +41,15 @@ def _write(path: Path, rows, header=HEADER):
 @needs_real
 def test_real_sequences_match_csv():
     results = list(reader.results(AV1))
-    assert len(results) == 20 and all(not r.skipped for r in results)
-    for r in results:
+    assert len(results) == 20
+    # 6 of the 20 sample sequences step 0.118-0.281 s (median), not 0.1 s: bad input, named
+    off = {r.item: r.error for r in results if r.skipped}
+    assert sorted(off) == ["10.csv", "12.csv", "14.csv", "16.csv", "19.csv", "20.csv"]
+    assert all(r.bad for r in results if r.skipped)
+    assert "0.281 s apart (median)" in off["10.csv"] and "span 13.1 s" in off["10.csv"]
+    kept = list(reader.results(AV1, step_tolerance=float("inf")))
+    assert all(not r.skipped for r in kept)
+    for r in kept:
         (s,) = r.scenes
         assert (s.n_steps, s.n_past, s.source) == (50, 20, "argoverse1")
         assert s.focal == 0 and s.valid[0].all()  # the AGENT track, all 50 steps
@@ -67,7 +74,7 @@ def test_real_sequences_match_csv():
 
 @needs_real
 def test_real_round_trip(tmp_path):
-    scenes = list(reader.scenes(AV1))
+    scenes = list(reader.scenes(AV1, step_tolerance=float("inf")))
     write_scenes(scenes, tmp_path / "ds")
     back = list(load_scenes(tmp_path / "ds"))
     assert [s.fingerprint() for s in back] == [s.fingerprint() for s in scenes]
@@ -241,6 +248,12 @@ def test_non_utf8_csv_is_bad_input(tmp_path, data, match):
      rf"line {len(_seq()) + 5}: second row for track agent at TIMESTAMP 100\.0$"),
     (lambda r: [""] + r[:2] + [""] + [r[2].replace(",OTHERS,", ",ALIEN,")] + r[3:],
      r"line 6: unknown OBJECT_TYPE 'ALIEN'"),
+    # an empty id, type or city; a second city (row 0 chose the map's city before)
+    (lambda r: r[:4] + [r[4].replace(",av,", ",,")] + r[5:], r"line 6: TRACK_ID is empty"),
+    (lambda r: r[:4] + [r[4].replace(",AV,", ",,")] + r[5:], r"line 6: OBJECT_TYPE is empty"),
+    (lambda r: r[:4] + [r[4].replace(",PIT", ",")] + r[5:], r"line 6: CITY_NAME is empty"),
+    (lambda r: r[:4] + [r[4].replace(",PIT", ",MIA")] + r[5:],
+     r"line 6: CITY_NAME 'MIA' after 'PIT'"),
 ])
 def test_line_numbers_count_blank_lines(tmp_path, mutate, match):
     """pyarrow skips blank lines: the messages said row index + 2, and the locator counted
@@ -270,7 +283,7 @@ def test_real_sequences_with_a_synthetic_map_default_window(tmp_path):
     from nlcap.sources.argoverse1 import CityLanes, load_maps
 
     av1 = real_data("argoverse1")
-    plain = list(reader.scenes(av1))
+    plain = list(reader.scenes(av1, step_tolerance=float("inf")))
     nodes, ways = [], []
     for n, s in enumerate(plain):
         for k in (0, 9, 19, 30, 49):
@@ -284,7 +297,28 @@ def test_real_sequences_with_a_synthetic_map_default_window(tmp_path):
     for city in ("PIT", "MIA"):
         (mp / f"pruned_argoverse_{city}_1_vector_map.xml").write_text(text)
     maps = load_maps(str(mp))
-    for s in reader.scenes(av1, map=str(mp), map_radius=3.0):
+    for s in reader.scenes(av1, map=str(mp), map_radius=3.0,
+                             step_tolerance=float("inf")):
         city: CityLanes = maps[s.meta["city"]]
         want = city.near(np.asarray(s.positions[0, 19], np.float64), 3.0)
         assert s.lanes == want and any(ln.id.endswith("_19") for ln in s.lanes)
+
+
+def test_a_sequence_off_ten_hertz_is_bad_input(tmp_path):
+    """Its scene would say dt = 0.1 s while its steps are 0.25 s apart: speed words and the
+    "3 s" horizon would be wrong. --step-tolerance inf keeps it."""
+    rows = [r.split(",", 1) for r in _seq()]
+    slow = [f"{100.0 + 2.5 * (float(t) - 100.0):.3f},{rest}" for t, rest in rows]
+    f = _write(tmp_path / "1.csv", slow)
+    with pytest.raises(BadInput, match=r"timestamps 0\.250 s apart \(median\).*span 12\.2 s"):
+        list(reader.scenes(f))
+    assert len(list(reader.scenes(f, step_tolerance=float("inf")))) == 1
+    ok = [f"{100.0 + 1.05 * (float(t) - 100.0):.3f},{rest}" for t, rest in rows]  # 5 % off
+    assert len(list(reader.scenes(_write(tmp_path / "2.csv", ok)))) == 1
+    from nlcap.cli import main
+
+    rc = main(["convert", "--source", "argoverse1", str(f), "--out", str(tmp_path / "o"),
+               "--step-tolerance", "inf"])
+    assert rc == 0
+    assert main(["convert", "--source", "womd", str(f), "--out", str(tmp_path / "p"),
+                 "--step-tolerance", "1"]) == 2

@@ -140,6 +140,7 @@ def _set(tb, name, values):
      r"row 7: timestep is not an integer: 7.5"),
     ("object_category", lambda v: [str(x) for x in v[:3]] + ["x"] + [str(x) for x in v[4:]],
      r"row 3: object_category is not an integer: 'x'"),
+    ("track_id", lambda v: v[:4] + [""] + v[5:], r"row 4: track_id is empty"),  # was a track ""
 ])
 def test_numeric_column_that_does_not_cast(tmp_path, name, values, match):
     """A numeric column stored as strings with one non-number escaped as a raw ValueError
@@ -188,6 +189,13 @@ def _map_doc(edit):
      r"lane segment 1: predecessors is a str \('12'\), not a list"),
     (lambda s: s["2"].update(is_intersection="false"),
      r"lane segment 2: is_intersection is 'false', not a JSON true / false"),
+    # these became lane ids "None" and "{'x': 1}": links to lanes that do not exist
+    (lambda s: s["2"].update(predecessors=[None, 1]),
+     r"lane segment 2: predecessors holds None, not a lane id"),
+    (lambda s: s["1"].update(left_neighbor_id={"x": 1}),
+     r"lane segment 1: left_neighbor_id holds \{'x': 1\}, not a lane id"),
+    (lambda s: s["1"].update(successors=[2.5]),
+     r"lane segment 1: successors holds 2.5, not a lane id"),
 ])
 def test_bad_map_values(tmp_path, edit, match):
     pq.write_table(_table(), tmp_path / f"scenario_{SID}.parquet")

@@ -243,6 +243,10 @@ def test_new_allowed_globals_are_narrow(payload, match):
      r"track ego: step 5: heading is not finite \(inf\)"),
     (lambda d: d["tracks"]["car1"]["state"]["velocity"].__setitem__((3, 0), np.nan),
      r"track car1: step 3: velocity is not finite \(\[nan, 0.0\]\)"),
+    (lambda d: d["metadata"].update(scenario_token=np.arange(3)),
+     r"metadata.scenario_token is a ndarray, expected a string"),
+    (lambda d: d["metadata"].update(scenario_token=b"\xff"),
+     r"metadata.scenario_token: bytes that are not UTF-8"),
 ])
 def test_bad_values_are_bad_input_naming_the_key(tmp_path, edit, match):
     """These escaped as raw ValueError / TypeError (a run with skip_bad stopped), or (inf
@@ -310,3 +314,34 @@ def test_real_velocity_is_causal():
         m = s.valid[:, t0] & s.valid[:, t0 - 1]
         back = (s.positions[m, t0].astype(np.float64) - s.positions[m, t0 - 1]) / s.dt
         np.testing.assert_allclose(s.velocity[m, t0], back, atol=2e-3)
+
+
+def test_scenario_token_becomes_a_json_value(tmp_path):
+    """A bytes or numpy token crashed the dataset write (json.dumps of the meta) with a
+    traceback, even with --skip-bad."""
+    from nlcap.sources import convert
+
+    for k, tok in enumerate((b"abc", np.int64(7), np.str_("t"), None)):
+        d = _scenario()
+        d["metadata"]["scenario_token"] = tok
+        (s,) = list(reader.scenes(_dump(tmp_path / f"t{k}.pkl", d)))
+        assert s.meta["scenario_token"] == (tok.decode() if isinstance(tok, bytes) else
+                                            (tok.item() if tok is not None else None))
+    rep = convert(reader, tmp_path, tmp_path / "out")
+    assert rep.converted == 4
+
+
+def test_a_track_without_heading_gets_it_from_its_positions(tmp_path):
+    """It got heading 0 (world +x): the ego of a real nuScenes scene ended 109 deg off its
+    direction of travel."""
+    d = _scenario()
+    st = d["tracks"]["car1"]["state"]
+    del st["heading"]
+    t = np.arange(100, dtype=np.float64)
+    st["position"] = np.stack([t * 0.0 + 3.0, -t, np.zeros(100)], axis=1)  # south
+    (s,) = list(reader.scenes(_dump(tmp_path / "h.pkl", d)))
+    k = s.track_ids.index("car1")
+    np.testing.assert_allclose(s.heading[k, 1:], -np.pi / 2, atol=1e-6)
+    assert s.meta["heading_from_positions"] == ["car1"]
+    assert "heading_from_positions" not in list(reader.scenes(_dump(tmp_path / "g.pkl",
+                                                                    _scenario())))[0].meta

@@ -7,6 +7,13 @@ the first 20 are observed, the last 30 are the future. The AGENT track is the fo
 * Steps are the sequence's distinct timestamps, in order. The sweeps are not exactly 0.1 s
   apart, so velocities use the true time differences (causally: backward differences, never
   reading the future at t = 0); headings come from the same displacements.
+* A sequence whose median step is more than ``step_tolerance`` (default 0.1, i.e. 10 %;
+  ``--step-tolerance``) off 0.1 s is bad input naming the measured step and span: its
+  scene would say dt = 0.1 s while 50 steps span, say, 13 s, so speed words, horizons and
+  minADE at "3 s" would all be wrong (5 of the 20 public sample sequences of
+  argoverse-api step 0.12-0.28 s). ``--step-tolerance inf`` keeps them, at dt = 0.1 s.
+* Every row needs a TRACK_ID, an OBJECT_TYPE and a CITY_NAME, and the city is one per file:
+  an empty one, or a second city, is bad input naming the line.
 * Agent types: the CSVs give no class. AGENT and AV are vehicles (the forecasting focal
   tracks are vehicles; AV is the ego car); OTHERS are ``unknown``.
 * Track order: AGENT, AV, then OTHERS in order of first appearance.
@@ -43,6 +50,7 @@ _ORDER = {"AGENT": 0, "AV": 1, "OTHERS": 2}
 N_PAST = 20
 DT = 0.1
 CITIES = ("PIT", "MIA")
+STEP_TOLERANCE = 0.1  # of DT: a median step off by more is bad input
 
 
 def _line_count(data: bytes) -> int:
@@ -142,7 +150,17 @@ def sequence_log(path: Path, options: dict[str, Any]) -> Log:
     tid_codes, ids = _codes(tb, "TRACK_ID", path)
     kind_inv, kinds = _codes(tb, "OBJECT_TYPE", path)
     xy = np.stack([_column(tb, "X", path), _column(tb, "Y", path)], axis=1).astype(np.float64)
-    city = str(_column(tb, "CITY_NAME", path)[0])
+    city_inv, cities = _codes(tb, "CITY_NAME", path)
+    for name, codes, names in (("TRACK_ID", tid_codes, ids), ("OBJECT_TYPE", kind_inv, kinds),
+                               ("CITY_NAME", city_inv, cities)):
+        if "" in names:
+            row = int(np.argmax(codes == names.index("")))
+            raise BadInput(path, f"{name} is empty", _line(path, row))
+    if len(cities) > 1:
+        row = int(np.argmax(city_inv != 0))
+        raise BadInput(path, f"CITY_NAME {cities[city_inv[row]]!r} after {cities[0]!r}: one "
+                             "sequence is in one city", _line(path, row))
+    city = cities[0]
     if not np.isfinite(ts).all():
         k = int(np.argmax(~np.isfinite(ts)))
         raise BadInput(path, f"TIMESTAMP is not finite ({ts[k]})", _line(path, k))
@@ -156,6 +174,14 @@ def sequence_log(path: Path, options: dict[str, Any]) -> Log:
             raise BadInput(path, f"unknown OBJECT_TYPE {name!r} (expected AV, AGENT or "
                                  "OTHERS)", _line(path, row))
     times, t_inv = np.unique(ts, return_inverse=True)
+    tol = float(options.get("step_tolerance", STEP_TOLERANCE))
+    if len(times) >= 2:
+        step = float(np.median(np.diff(times)))
+        if not abs(step - DT) <= tol * DT:
+            raise BadInput(path, f"timestamps {step:.3f} s apart (median), not Argoverse 1's "
+                                 f"{DT} s: its {len(times)} steps span "
+                                 f"{times[-1] - times[0]:.1f} s (--step-tolerance, now "
+                                 f"{tol:g}, is how far off {DT} s a step may be)")
     inv = tid_codes
     A = len(ids)
     first = np.arange(A)  # codes are in order of first appearance
@@ -322,7 +348,9 @@ class Argoverse1Reader(Reader):
     title = "Argoverse 1.1 motion forecasting (CSV per sequence)"
     item_kind = "sequence"
     options_help = {"map": "vector map XML file or folder (optional)",
-                    "map_radius": "metres around the focal agent at t = 0 (default 80)"}
+                    "map_radius": "metres around the focal agent at t = 0 (default 80)",
+                    "step_tolerance": "how far the median step may be off 0.1 s, as a "
+                                      "fraction (default 0.1)"}
 
     def units(self, path: Path, options: dict[str, Any]) -> list[Any]:
         root = Path(path)

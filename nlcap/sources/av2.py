@@ -130,23 +130,33 @@ def map_lanes(path: Path) -> tuple[tuple[Lane, ...], int]:
             if v is not None and not isinstance(v, list):
                 raise BadInput(path, f"{k} is a {type(v).__name__} ({v!r}), not a list of "
                                      "lane ids", where)
-            links[k] = tuple(str(x) for x in v or ())
+            links[k] = tuple(_lane_id(path, x, where, k) for x in v or ())
         inter = seg.get("is_intersection", False)
         if not isinstance(inter, bool):  # a JSON string "false" is not false
             raise BadInput(path, f"is_intersection is {inter!r}, not a JSON true / false",
                            where)
 
-        def nb(v: Any) -> str | None:
-            return None if v is None else str(v)
-
         lanes.append(Lane(
             id=str(seg.get("id", key)), centerline=pts.astype(np.float32), is_intersection=inter,
             turn_direction=turn_from_centerline(pts) if inter else "none",
             predecessors=links["predecessors"], successors=links["successors"],
-            left_neighbor=nb(seg.get("left_neighbor_id")),
-            right_neighbor=nb(seg.get("right_neighbor_id")),
+            left_neighbor=_lane_id(path, seg.get("left_neighbor_id"), where,
+                                   "left_neighbor_id", none_ok=True),
+            right_neighbor=_lane_id(path, seg.get("right_neighbor_id"), where,
+                                    "right_neighbor_id", none_ok=True),
         ))
     return tuple(lanes), short
+
+
+def _lane_id(path: Path, v: Any, where: str, key: str, none_ok: bool = False) -> str | None:
+    """A lane id of the map JSON (an integer, or a string) as the Lane's string id; null only
+    where the schema allows it (a missing neighbour). Anything else is bad input: as a
+    string ("None", "{'x': 1}") it would link to a lane that does not exist."""
+    if v is None and none_ok:
+        return None
+    if isinstance(v, str) or (isinstance(v, int) and not isinstance(v, bool)):
+        return str(v)
+    raise BadInput(path, f"{key} holds {v!r}, not a lane id (an integer or a string)", where)
 
 
 def find_map(parquet: Path, scenario_id: str) -> Path | None:
@@ -180,6 +190,8 @@ def scenario_log(path: Path, notes: list[str]) -> Log:
     if tb.num_rows == 0:
         raise BadInput(path, "no rows")
     inv, ids = _codes(tb, "track_id", path)
+    if "" in ids:
+        raise BadInput(path, "track_id is empty", f"row {int(np.argmax(inv == ids.index('')))}")
     tinv, tnames = _codes(tb, "object_type", path)
     for k, name in enumerate(tnames):
         if name not in OBJECT_TYPES:

@@ -51,6 +51,9 @@ def register(sub: Any) -> None:
     p.add_argument("--map-radius", type=float, default=80.0, metavar="M",
                    help="argoverse1: lanes within M metres of the focal agent at t = 0 "
                         "(default 80)")
+    p.add_argument("--step-tolerance", type=float, metavar="R",
+                   help="argoverse1: a sequence whose median step is off 0.1 s by more than "
+                        "R x 0.1 s is bad input (default 0.1; inf keeps every sequence)")
     p.add_argument("--min-complete", type=positive_int, metavar="N",
                    help="eth_ucy: pedestrians observed at all window steps a window needs "
                         "(default 1; Social-GAN used 2)")
@@ -70,6 +73,12 @@ def run(args: argparse.Namespace) -> int:
                              "carry their own map)")
         options["map"] = args.map
         options["map_radius"] = float(args.map_radius)
+    if args.step_tolerance is not None:
+        if args.source != "argoverse1":
+            raise UsageError("--step-tolerance is for --source argoverse1")
+        if not args.step_tolerance >= 0:
+            raise UsageError(f"--step-tolerance must be >= 0, got {args.step_tolerance}")
+        options["step_tolerance"] = float(args.step_tolerance)
     if args.min_complete is not None:
         if args.source != "eth_ucy":
             raise UsageError("--min-complete is for --source eth_ucy")

@@ -15,7 +15,10 @@ A scenario dict has ``id``, ``length``, ``metadata`` (``dataset``, ``sdc_id``,
 ``objects_of_interest``), ``tracks`` (id -> ``type``, ``state`` with ``position [T, 2|3]``,
 ``heading [T]``, ``velocity [T, 2]``, ``valid [T]``) and ``map_features`` (id -> ``type``,
 ``polyline``, and for lanes optionally ``entry_lanes``, ``exit_lanes``, ``left_neighbor``,
-``right_neighbor``). The dataset's own heading is used. Its velocity is checked (shape,
+``right_neighbor``). The dataset's own heading is used; a track without one gets its
+heading from its positions (causal backward differences, as readers without headings do;
+``meta["heading_from_positions"]`` lists those tracks), never 0. ``metadata.scenario_token``
+must be a string or an integer (bytes are decoded). Its velocity is checked (shape,
 finite where valid) but not used: the converters store a forward difference (in the
 nuScenes pickles ``velocity[t] == (position[t + 1] - position[t]) / dt`` exactly), which
 holds the first future position at t = 0; the velocity is computed causally from the
@@ -42,7 +45,7 @@ from typing import Any
 
 import numpy as np
 
-from ..scene import Lane
+from ..scene import Lane, heading_from_positions
 from .common import BadInput, ItemResult, Log, Reader, Window, find_files, item_name, \
     log_result
 
@@ -177,6 +180,21 @@ def _entries(path: Path, md: dict, key: str) -> list[tuple[Any, Any]]:
     raise BadInput(path, f"metadata {key} is a {type(v).__name__} ({v!r}), not a dict or list")
 
 
+def _token(path: Path, v: Any) -> str | int | None:
+    """``metadata.scenario_token`` as a JSON value: a string, an integer or None (bytes are
+    decoded, numpy integers and strings unwrapped); anything else is bad input."""
+    if isinstance(v, np.generic):
+        v = v.item()
+    if isinstance(v, bytes):
+        try:
+            return v.decode("utf-8")
+        except UnicodeDecodeError:
+            raise BadInput(path, "metadata.scenario_token: bytes that are not UTF-8") from None
+    if v is None or isinstance(v, str) or (isinstance(v, int) and not isinstance(v, bool)):
+        return v
+    raise BadInput(path, f"metadata.scenario_token is a {type(v).__name__}, expected a string")
+
+
 def scenario_log(path: Path, d: Any) -> Log:
     if not isinstance(d, dict):
         raise BadInput(path, f"top level is a {type(d).__name__}, not a ScenarioDescription dict")
@@ -192,6 +210,7 @@ def scenario_log(path: Path, d: Any) -> Log:
     A = len(ids)
     pos = heading = velocity = valid = None
     types = []
+    no_heading: list[int] = []  # tracks whose state has no heading
     for a, (tid, tr) in enumerate(tracks.items()):
         where = f"track {tid}"
         if not isinstance(tr, dict) or "state" not in tr or "type" not in tr:
@@ -223,6 +242,8 @@ def scenario_log(path: Path, d: Any) -> Log:
             if len(h) != T:
                 raise BadInput(path, f"heading has {len(h)} steps, expected {T}", where)
             heading[a] = h
+        else:
+            no_heading.append(a)
         vel = st.get("velocity")
         if vel is not None:
             try:
@@ -246,6 +267,9 @@ def scenario_log(path: Path, d: Any) -> Log:
             raise BadInput(path, f"unknown object type {typ!r}", where)
         types.append(OBJECT_TYPES[typ])
     assert pos is not None and valid is not None
+    if no_heading:  # from the positions, causally (as readers without headings do), not 0
+        k = np.asarray(no_heading)
+        heading[k] = heading_from_positions(pos[k], valid[k])
     index = {t: k for k, t in enumerate(ids)}
     cands: list[int] = []
 
@@ -304,7 +328,9 @@ def scenario_log(path: Path, d: Any) -> Log:
                           right_neighbor=right[0] if right else None))
     meta: dict[str, Any] = {"file": path.name, "dataset": dataset or None,
                             "sdc_id": str(md["sdc_id"]) if md.get("sdc_id") is not None else None,
-                            "scenario_token": md.get("scenario_token")}
+                            "scenario_token": _token(path, md.get("scenario_token"))}
+    if no_heading:
+        meta["heading_from_positions"] = [ids[a] for a in no_heading]
     if short:
         meta["lanes_too_short"] = short
     sid = str(d.get("id") or md.get("scenario_id") or path.stem)
