@@ -69,6 +69,11 @@ def evaluate(ds: SceneDataset, model=None, *, split: str = "test", seed: int = 0
     if model is None and noise_scale != 1.0:
         raise ValueError("constant velocity has no latent noise to scale")
     info = ds.info()
+    if isinstance(info["dt"], list) or isinstance(info["n_past"], list):
+        raise ValueError(f"{ds.path}: scenes of several time bases (dt {info['dt']}, "
+                         f"{info['n_past']} past steps); evaluate one at a time")
+    if model is not None:
+        model.check_time_base(int(info["n_past"]), float(info["dt"]), str(ds.path))
     hz = horizons(float(info["dt"]), int(info["n_future"]))
     lang = model is not None and model.config.uses_language
     bcfg = model.config.batch_config() if model is not None else BatchConfig()

@@ -7,7 +7,7 @@ import sys
 import time
 from pathlib import Path
 
-from .cli import CommandError, UsageError, dumps_json, open_dataset
+from .cli import CommandError, UsageError, dumps_json, open_dataset, positive_int
 
 TABLE_ROWS = (("lstm", {"decoder": "lstm"}), ("mha", {"decoder": "mha"}),
               ("ours_no_attention", {"no_attention": True}),
@@ -48,7 +48,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--captions")
     p.add_argument("--split", default="test", choices=["train", "val", "test", "all"])
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("-n", "--n-samples", type=int, default=6)
+    p.add_argument("-n", "--n-samples", type=positive_int, default=6)
     p.add_argument("--entropy-mode", choices=["kde", "paper"], default="kde")
     p.add_argument("--noise-scale", type=float, default=1.0,
                    help="multiply the latent noise (1: the model as trained; 0: its mean); "
@@ -76,8 +76,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     g = p.add_mutually_exclusive_group(required=True)
     g.add_argument("--scene", help="scenario id")
     g.add_argument("--index", type=int, help="scene index in the dataset")
-    p.add_argument("-n", type=int, default=6, help="number of samples")
-    p.add_argument("--description", help="words for the focal agent, e.g. 'SlowDown TurnLeft'")
+    p.add_argument("-n", type=positive_int, default=6, help="number of samples")
+    p.add_argument("--description",
+                   help="words for the focal agent, e.g. 'SlowDown TurnLeft' (synthetic) or "
+                        "'The car slows down behind agent 2.' (natural: the vocabulary's "
+                        "tokenizer reads it, 'agent K' is the scene's K-th agent); '' is the "
+                        "empty description")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--plot", help="PNG file")
     p.add_argument("--json", action="store_true")
@@ -227,14 +231,14 @@ def cmd_sample(a: argparse.Namespace) -> int:
     model = NlcapModel.from_pretrained(ck)
     torch.manual_seed(a.seed)
     desc = None
-    if a.description:
+    if a.description is not None:
         if not model.config.uses_language:
             raise UsageError(f"the {model.config.variant} model takes no description")
-        words = a.description.split()
-        unknown = [w for w in words if w not in model.vocab.stoi]
-        if unknown:
-            raise UsageError(f"words not in the vocabulary: {unknown}")
-        desc = [{scene.track_ids[scene.focal]: words}]
+        desc = [{scene.track_ids[scene.focal]: a.description}]
+        try:  # the words as predict reads them (a natural vocabulary's tokenizer)
+            model.encode_descriptions([scene], desc)
+        except ValueError as e:
+            raise UsageError(f"--description: {e}") from None
     try:
         pred = model.predict([scene], a.n, descriptions=desc)[0]
     except ValueError as e:

@@ -400,13 +400,14 @@ class _GenStep(torch.nn.Module):
         return self.model.discriminator_loss(batch)
 
 
-def make_model(cfg: TrainConfig, vocab, emb, n_past: int = 20, n_future: int = 30):
+def make_model(cfg: TrainConfig, vocab, emb, n_past: int = 20, n_future: int = 30,
+               dt: float | None = None):
     from .model import NlcapConfig, NlcapModel
 
     over: dict[str, Any] = {"dropout": cfg.dropout, "n_samples": cfg.n_samples,
                             "teacher_forcing": cfg.teacher_forcing,
                             "description_dropout": cfg.description_dropout,
-                            "past_steps": n_past, "future_steps": n_future}
+                            "past_steps": n_past, "future_steps": n_future, "dt": dt}
     if not cfg.gan:
         over["gan_weight"] = 0.0
     if emb is not None:
@@ -470,7 +471,11 @@ def train(cfg: TrainConfig, resume: bool = False) -> dict[str, Any]:
     if isinstance(info["n_past"], list) or isinstance(info["n_future"], list):
         raise ValueError(f"{cfg.data}: scenes of several horizons {info['n_past']} / "
                          f"{info['n_future']}; convert with one --past/--future")
-    model = make_model(cfg, vocab, emb, info["n_past"], info["n_future"]).to(dev)
+    if isinstance(info["dt"], list):
+        raise ValueError(f"{cfg.data}: scenes of several time steps {info['dt']} s; train on "
+                         "one at a time")
+    model = make_model(cfg, vocab, emb, info["n_past"], info["n_future"],
+                       float(info["dt"])).to(dev)
     splits = split_indices(ds)
     pool = list(range(len(ds))) if cfg.train_split == "all" else splits["train"]
     train_idx = pool[: cfg.max_train_scenes] if cfg.max_train_scenes else pool
@@ -486,9 +491,12 @@ def train(cfg: TrainConfig, resume: bool = False) -> dict[str, Any]:
     cache = ArrayCache(ds, train_idx, bcfg, tokens)
     if cfg.val_data:
         vds = load_scenes(cfg.val_data)
-        if (vds.info()["n_past"], vds.info()["n_future"]) != (info["n_past"], info["n_future"]):
-            raise ValueError(f"{cfg.val_data}: horizons {vds.info()['n_past']} / "
-                             f"{vds.info()['n_future']} differ from {cfg.data}'s")
+        vi = vds.info()
+        if (vi["n_past"], vi["n_future"], vi["dt"]) != (info["n_past"], info["n_future"],
+                                                        info["dt"]):
+            raise ValueError(f"{cfg.val_data}: horizons {vi['n_past']} / {vi['n_future']} "
+                             f"steps of {vi['dt']} s differ from {cfg.data}'s "
+                             f"({info['n_past']} / {info['n_future']} of {info['dt']} s)")
         val = ArrayCache(vds, range(len(vds)), bcfg, None)
     else:
         val_idx = splits["val"]

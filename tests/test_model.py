@@ -202,6 +202,13 @@ def test_natural_vocabulary_with_word_vectors_round_trip(scenes, tmp_path):
     p2 = m2.predict(scenes[:1], 2, descriptions=[["The agent turns left."]], seed=0)
     assert p1[0].sentences[0][0] == vocab.tokenize("The agent turns left.")
     assert np.allclose(p1[0].trajectories, p2[0].trajectories, atol=1e-5)
+    # "agent K" is the scene's K-th agent, as in imported captions (it was slot K here)
+    from nlcap.data import select_agents
+
+    sc = next(s for s in scenes if select_agents(s, 4) != sorted(select_agents(s, 4)))
+    slot = select_agents(sc, 4).index(1)  # where the scene's agent 2 sits
+    ids, _ = m.encode_descriptions([sc], [["The agent slows down behind agent 2."]])
+    assert vocab.decode(ids[0, 0].tolist())[-1] == f"Agent#{slot + 1}"
 
 
 def test_packed_token_encoder_is_exact():
@@ -787,3 +794,66 @@ def test_sampled_sentences_name_only_agents_the_scene_has(batch):
     with pytest.raises(ValueError, match="forbid rows"):
         s._constrain(torch.zeros(3, VOCAB.size), 1,
                      forbid=(torch.tensor(agent_ids), torch.zeros(2, 4, dtype=torch.bool)))
+
+
+def test_a_checkpoint_missing_a_tensor_is_refused(tmp_path):
+    """transformers gave a tensor the file lacks uninitialised memory (NaN, or 1e31) and only
+    logged it, which the CLI hides: nlcap sample then ran on garbage, exit 0."""
+    from safetensors.torch import load_file, save_file
+
+    m = tiny_model("ours")
+    m.save_pretrained(tmp_path)
+    f = tmp_path / "model.safetensors"
+    sd = load_file(f)
+    del sd["decoder.init_h.weight"]
+    save_file(sd, f, metadata={"format": "pt"})
+    with pytest.raises(ValueError, match=r"missing keys: decoder\.init_h\.weight"):
+        NlcapModel.from_pretrained(tmp_path)
+    sd["decoder.init_h.weight"] = m.state_dict()["decoder.init_h.weight"]
+    sd["extra.weight"] = torch.zeros(2)
+    save_file(sd, f, metadata={"format": "pt"})
+    with pytest.raises(ValueError, match=r"unexpected keys: extra\.weight"):
+        NlcapModel.from_pretrained(tmp_path)
+    del sd["extra.weight"]
+    save_file(sd, f, metadata={"format": "pt"})
+    m2, info = NlcapModel.from_pretrained(tmp_path, output_loading_info=True)
+    assert not info["missing_keys"]
+
+
+def test_predict_reads_the_empty_description_as_all_pad(scenes):
+    """[] and "" are the empty description (all <pad>: what description dropout trains and
+    information gain compares with), not <bos> <eos>; specials are not words; n_samples
+    0 is an error, not the default."""
+    m = tiny_model("ours")
+    sc = scenes[0]
+    for empty in ([], ""):
+        ids, mask = m.encode_descriptions([sc], [[empty]])
+        assert mask[0, 0] and (ids[0, 0] == VOCAB.pad_id).all()
+    a = m.predict([sc], 2, descriptions=[[[]]], seed=1)[0]
+    b = collate([sc], m.config.batch_config())
+    dm = torch.tensor([[True, False, False, False]])
+    with torch.no_grad():
+        pad = m(b, 2, generator=gen(1), description_mask=dm,
+                descriptions=torch.zeros(1, 4, m.config.max_tokens, dtype=torch.long))
+    want = m._scene_predictions([sc], b, pad, dm)[0]
+    np.testing.assert_array_equal(a.trajectories, want.trajectories)
+    assert a.sentences[0] == [[], []]  # slot 0 read the empty description
+    for bad in (["TurnLeft", "<eos>", "Stop"], ["<unk>"]):
+        with pytest.raises(ValueError, match="special tokens"):
+            m.encode_descriptions([sc], [[bad]])
+    with pytest.raises(ValueError, match="n_samples must be positive, got 0"):
+        m.predict([sc], 0)
+
+
+def test_predict_refuses_another_time_base(scenes):
+    """A config the trainer wrote records dt: another step length or history is refused (a
+    model for 0.1 s steps on ETH/UCY's 0.4 s predicted on the wrong clock, silently)."""
+    sc = scenes[0]
+    m = tiny_model("ours", dt=sc.dt)
+    m.predict([sc], 2)
+    with pytest.raises(ValueError, match=r"0\.4 s per step, the model was trained on 0\.1 s"):
+        m.predict([sc.replace(dt=0.4)], 2)
+    m3 = tiny_model("ours", dt=sc.dt, past_steps=sc.n_past + 1)
+    with pytest.raises(ValueError, match=f"{sc.n_past} past steps, the model was trained on"):
+        m3.predict([sc], 2)
+    tiny_model("ours").predict([sc.replace(dt=0.4)], 2)  # a config without dt: not checked

@@ -354,7 +354,7 @@ def test_sample_cli_with_an_edited_description(tiny, tmp_path, capsys):
     stop = json.loads(capsys.readouterr().out)
     assert stop["samples"][0]["trajectory"] != left["samples"][0]["trajectory"]
     assert main(args + ["--description", "Fly"]) == 2
-    assert "not in the vocabulary" in capsys.readouterr().err
+    assert "words ['Fly'] are not in the synthetic vocabulary" in capsys.readouterr().err
 
 
 def test_model_settings_from_the_config_are_checked(tiny, tmp_path):
@@ -494,6 +494,20 @@ def test_natural_training_reports_captions_and_takes_max_tokens(tiny, tiny_capti
     assert res["captions"]["captions_matched"] == 48 and np.isfinite(res["bleu"])
     assert "tok:none" in res["bleu_signature"]
     assert 0.0 <= res["generated_unk_fraction"] <= 1.0
+    # nlcap sample --description goes through the natural tokenizer: a caption as written
+    # ("The", "stops.") was refused word by word before
+    from nlcap.cli import main
+
+    args = ["sample", str(tmp_path / "nat"), "--data", str(tiny), "--index", "0", "-n", "1",
+            "--json"]
+    assert main(args + ["--description", "The agent stops."]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["samples"][0]["tokens"] == ["the", "agent", "stops"]
+    assert main(args + ["--description", "The agent flies."]) == 2
+    assert "['flies'] are not in the natural vocabulary" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as e:  # argparse: -n must be positive
+        main(args + ["-n", "0"])
+    assert e.value.code == 2
 
 
 def test_captions_of_other_scenes_are_refused(tiny, tiny_captions, tmp_path):

@@ -87,6 +87,7 @@ class NlcapConfig(PretrainedConfig):
         max_agents: int = 4,
         past_steps: int = 20,
         future_steps: int = 30,
+        dt: float | None = None,
         max_lanes: int = 32,
         lane_points: int = 10,
         lane_radius: float = 60.0,
@@ -134,6 +135,8 @@ class NlcapConfig(PretrainedConfig):
         self.max_tokens = int(max_tokens)
         self.max_agents = int(max_agents)
         self.past_steps, self.future_steps = int(past_steps), int(future_steps)
+        # seconds per step of the training data (None: not recorded, checkpoints before it)
+        self.dt = None if dt is None else float(dt)
         self.max_lanes, self.lane_points = int(max_lanes), int(lane_points)
         self.lane_radius = float(lane_radius)
         self.n_agent_types, self.lane_attr_dim = int(n_agent_types), int(lane_attr_dim)
@@ -445,8 +448,21 @@ class NlcapModel(PreTrainedModel):
         if not (path / "model.safetensors").is_file():
             raise FileNotFoundError(f"{path}: no model.safetensors here")
         kwargs.setdefault("use_safetensors", True)
+        want_info = bool(kwargs.pop("output_loading_info", False))
         with _quiet_hf():
-            model = super().from_pretrained(str(path), *args, **kwargs)
+            model, info = super().from_pretrained(str(path), *args, output_loading_info=True,
+                                                  **kwargs)
+        # a tensor the file lacks would keep uninitialised memory (_init_weights leaves
+        # modules alone), and transformers only logs it: refuse, naming the keys
+        problems = {k: sorted(str(x) for x in info.get(k) or ())
+                    for k in ("missing_keys", "unexpected_keys", "mismatched_keys")}
+        if any(problems.values()):
+            said = "; ".join(f"{k.replace('_', ' ')}: {', '.join(v[:8])}"
+                             + (f" (+{len(v) - 8} more)" if len(v) > 8 else "")
+                             for k, v in problems.items() if v)
+            raise ValueError(f"{path / 'model.safetensors'} does not match the model that "
+                             f"config.json describes ({said}); was it saved by another "
+                             "version of nlcap?")
         if (path / "vocab.json").is_file():
             import json
 
@@ -459,7 +475,7 @@ class NlcapModel(PreTrainedModel):
         c = model.config
         if c.uses_language and c.pretrained_embedding_dim and c.freeze_pretrained_embedding:
             model.token_embedding.embed.weight.requires_grad_(False)  # loading resets it
-        return model
+        return (model, info) if want_info else model
 
     def generator_parameters(self) -> list[nn.Parameter]:
         """Everything the generator's optimiser updates (all but the discriminator)."""
@@ -520,7 +536,7 @@ class NlcapModel(PreTrainedModel):
         coverage (``bench/entropy_frontier.py``). The Gumbel noise of sampled words is kept.
         """
         c = self.config
-        n = int(n_samples or c.n_samples)
+        n = int(c.n_samples if n_samples is None else n_samples)
         if n <= 0:
             raise ValueError(f"n_samples must be positive, got {n}")
         if not (float(noise_scale) >= 0.0 and np.isfinite(noise_scale)):
@@ -632,6 +648,22 @@ class NlcapModel(PreTrainedModel):
                                agent_attention=agt)
 
     # ------------------------------------------------------------------ losses
+    def check_time_base(self, n_past: int, dt: float, where: str) -> None:
+        """Refuse data of another time base than the model was trained on: another number of
+        past steps, or (where the config records it) another step length. A model for 20
+        steps at 0.1 s run on ETH/UCY's 8 at 0.4 s would predict on the wrong clock.
+        Only a config that records ``dt`` (the trainer's, since 2026-12-21) is checked: a
+        hand-built one's ``past_steps`` is the default, whatever its data."""
+        c = self.config
+        if c.dt is None:
+            return
+        if int(n_past) != c.past_steps:
+            raise ValueError(f"{where}: {n_past} past steps, the model was trained on "
+                             f"{c.past_steps}")
+        if abs(float(dt) - c.dt) > 1e-6 * max(c.dt, 1e-9):
+            raise ValueError(f"{where}: {float(dt):g} s per step, the model was trained on "
+                             f"{c.dt:g} s")
+
     def _check_future(self, batch) -> None:
         t = batch.future.shape[2]
         if t != self.config.future_steps:
@@ -667,7 +699,9 @@ class NlcapModel(PreTrainedModel):
         """
         c = self.config
         self._check_future(batch)
-        n = int(n_samples or c.n_samples)
+        n = int(c.n_samples if n_samples is None else n_samples)
+        if n <= 0:
+            raise ValueError(f"n_samples must be positive, got {n}")
         desc = dmask = None
         tokens = getattr(batch, "tokens", None)
         if c.uses_language and self.training and (c.teacher_forcing > 0 and tokens is not None
@@ -733,7 +767,12 @@ class NlcapModel(PreTrainedModel):
         ``descriptions[i]`` for scene i is None (sample for every agent), a sequence in slot
         order (see :func:`nlcap.data.select_agents`) whose entries are None (sample), a
         string or a list of words, or a mapping from track id to a string or words. Words
-        are checked against the vocabulary (unknown words are an error, not ``<unk>``).
+        are checked against the vocabulary (unknown words, and the special tokens, are an
+        error, not ``<unk>``). An empty string or list is the empty description, the all-
+        ``<pad>`` row that ``description_dropout`` trains and information gain compares
+        with ("no words known"). A string for a natural vocabulary goes through its
+        tokenizer, with "agent K" meaning the scene's K-th agent (its track order), as in
+        imported captions; ``Agent#k`` is always slot k - 1.
         """
         from ..data import select_agents
 
@@ -753,6 +792,9 @@ class NlcapModel(PreTrainedModel):
             if d is None:
                 continue
             sel = select_agents(scene, a)
+            agent_slots = [-1] * scene.n_agents  # scene agent -> slot, as captions import
+            for slot, agent in enumerate(sel):
+                agent_slots[agent] = slot
             if isinstance(d, Mapping):
                 tracks = [scene.track_ids[k] for k in sel]
                 d = {str(k): v for k, v in d.items()}  # Scene keeps track ids as str
@@ -772,7 +814,10 @@ class NlcapModel(PreTrainedModel):
             for k, words in enumerate(slots):
                 if words is None:
                     continue
-                words = self._words(words, scene.scenario_id, k)
+                words = self._words(words, scene.scenario_id, k, agent_slots)
+                mask[i, k] = True
+                if not words:  # the empty description: all <pad>
+                    continue
                 if len(words) > m - 2:
                     raise ValueError(f"scene {scene.scenario_id!r}, agent slot {k}: "
                                      f"{len(words)} words, at most {m - 2} fit")
@@ -784,16 +829,22 @@ class NlcapModel(PreTrainedModel):
                     raise ValueError(f"scene {scene.scenario_id!r}, agent slot {k}: the description "
                                      f"names Agent#{max(named) + 1}, but the scene has "
                                      f"{len(sel)} selected agent(s)")
-                mask[i, k] = True
         return ids, mask
 
-    def _words(self, words, scenario_id: str, slot: int) -> list[str]:
+    def _words(self, words, scenario_id: str, slot: int,
+               agent_slots: Sequence[int] | None = None) -> list[str]:
+        from ..vocab.base import SPECIALS
+
         if isinstance(words, str):
             tok = getattr(self.vocab, "tokenize", None)
-            words = list(tok(words)) if callable(tok) else words.split()
+            words = list(tok(words, agent_slots)) if callable(tok) else words.split()
         words = [str(w) for w in words]
+        special = [w for w in words if w in SPECIALS]
+        if special:
+            raise ValueError(f"scene {scenario_id!r}, agent slot {slot}: {special} are special "
+                             "tokens, not words (an empty description is an empty list)")
         unk = self.vocab.unk_id
-        bad = [w for w in words if self.vocab.token_to_id(w) == unk and w != "<unk>"]
+        bad = [w for w in words if self.vocab.token_to_id(w) == unk]
         if bad:
             raise ValueError(f"scene {scenario_id!r}, agent slot {slot}: words {bad} are not in "
                              f"the {getattr(self.vocab, 'kind', '')} vocabulary "
@@ -818,6 +869,8 @@ class NlcapModel(PreTrainedModel):
         scenes = list(scenes)
         if not scenes:
             return []
+        for s in scenes:
+            self.check_time_base(s.n_past, s.dt, f"scene {s.scenario_id!r}")
         enc = self.encode_descriptions(scenes, descriptions)
         gen = None
         if seed is not None:
