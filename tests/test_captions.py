@@ -114,6 +114,8 @@ def test_bad_example_every_reason_with_lines(scenes):
     ("bad time", "example-0001,veh0,The agent stops.,a,soon,3,train\n", 2),
     ("bad time", "example-0001,veh0,The agent stops.,a,-1,3,train\n", 2),
     ("bad time", "example-0001,veh0,The agent stops.,a,2,1,train\n", 2),
+    ("bad time", "example-0001,veh0,The agent stops.,a,1_0,30,train\n", 2),  # float() took it
+    ("bad time", "example-0001,veh0,The agent stops.,a,\u0663,30,train\n", 2),
     ("no words", "example-0001,veh0,...!!!,a,,,train\n", 2),
     ("no words", 'example-0001,veh0,"-- ,,, ??",a,,,train\n', 2),
     ("no words", "example-0001,veh0,\u200b\u00ad\ufeff,a,,,train\n", 2),
@@ -188,6 +190,10 @@ def test_header_errors(tmp_path, scenes):
                         scenes)
     with pytest.raises(CaptionError, match="no such file"):
         import_captions(tmp_path / "missing.csv", scenes)
+    # a spreadsheet's trailing empty header cells are ignored columns, not duplicates
+    res = import_captions(_csv(tmp_path, "example-0001,veh0,The agent stops.,,\n",
+                               header="scenario_id,track_id,caption,,\n"), scenes)
+    assert res.accepted == 1 and res.ignored_columns == ["", ""]
 
 
 def test_default_split_is_stable_balanced_and_the_training_split():
@@ -267,6 +273,16 @@ def test_cli_import_json_and_report(tmp_path, scenes_dir, capsys):
         rows = list(csv.DictReader(f))
     assert len(rows) == 13 and rows[0]["line"] == "3" and rows[0]["reason"] == "empty"
     assert load_captions(tmp_path / "caps").summary["rejected"] == 13
+    # without --report (and with --json, which printed counts only) every rejected row is
+    # still beside the captions, and the JSON says where
+    rc = main(["captions", "import", str(EXAMPLES / "captions_bad.csv"), "--scenes",
+               str(scenes_dir), "--out", str(tmp_path / "caps2"), "--json"])
+    out = json.loads(capsys.readouterr().out)
+    assert rc == 0 and out["report"] == str(tmp_path / "caps2" / "rejected.csv")
+    with open(out["report"], encoding="utf-8", newline="") as f:
+        assert list(csv.DictReader(f)) == rows
+    caps2 = load_captions(tmp_path / "caps2")
+    assert caps2.summary["rejected_rows"] == "rejected.csv" and len(caps2) == 2
 
 
 def test_scene_split_is_authoritative_for_vocab_build(tmp_path, scenes_dir, scenes, capsys):

@@ -221,3 +221,46 @@ def test_save_load_embeddings_and_layer(tmp_path, glove):
     np.testing.assert_array_equal(out.detach().numpy()[0], glove["slow"])
     with pytest.raises(FileNotFoundError):
         load_embeddings(tmp_path / "none")
+
+
+def test_unreadable_vectors_files_are_vectors_errors(tmp_path):
+    """A truncated .txt.gz (an interrupted download), a .gz that is not gzip and a damaged
+    .npy in a vectors folder ended in raw EOFError / BadGzipFile / ValueError tracebacks."""
+    import gzip
+
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    whole = gzip.compress(b"".join(f"w{i} 0.1 0.2 0.3\n".encode() for i in range(20000)))
+    cut = tmp_path / "cut.txt.gz"
+    cut.write_bytes(whole[: len(whole) // 2])
+    with pytest.raises(VectorsError, match=r"cut\.txt\.gz: unreadable \(EOFError"):
+        load_vectors(cut, cache_dir=False)
+    fake = tmp_path / "fake.txt.gz"
+    fake.write_bytes(b"the 0.1 0.2 0.3\n")
+    with pytest.raises(VectorsError, match=r"fake\.txt\.gz: unreadable \(BadGzipFile"):
+        load_vectors(fake, cache_dir=False)
+    for name, data in (("trunc", None), ("objects", np.array([{"a": 1}], object))):
+        d = tmp_path / name
+        d.mkdir()
+        if data is None:
+            np.save(d / "m.npy", np.ones((50, 4), np.float32))
+            (d / "m.npy").write_bytes((d / "m.npy").read_bytes()[:300])
+        else:
+            np.save(d / "m.npy", data, allow_pickle=True)
+        pq.write_table(pa.table({"index": ["the"]}), d / "w.parquet")
+        with pytest.raises(VectorsError, match=r"m\.npy: not a readable \.npy matrix"):
+            load_vectors(d)
+
+
+def test_a_cased_vectors_file_serves_lower_case_tokens(tmp_path):
+    """Tokens are lower case: a word that a cased file (GloVe 840B, word2vec) holds only as
+    "Car" had no vector; now the first row whose key lower-cases to it."""
+    from nlcap.vocab.embeddings import lookup
+
+    g = tmp_path / "g.txt"
+    g.write_text("the 0.1 0.2 0.3\nagent 1 2 3\nCar 4 5 6\nCAR 7 8 9\n")
+    kv = load_vectors(g, cache_dir=False)
+    np.testing.assert_allclose(lookup(kv, "car"), [4, 5, 6])
+    np.testing.assert_allclose(lookup(kv, "the"), [0.1, 0.2, 0.3], rtol=1e-6)
+    assert lookup(kv, "bus") is None

@@ -28,6 +28,10 @@ REAL = ROOT.parent / "shared" / "data" / "real"
     ("The ego agent yields", ["the", "agent", "yields"]),
     ("the ego-agent yields", ["the", "agent", "yields"]),
     ("drives at 10mph in the 2nd lane", ["drives", "at", "10", "mph", "in", "the", "2nd", "lane"]),
+    # a missing space after "agent K" lost the reference ("2,then" stayed one word)
+    ("slows behind agent 2,then turns", ["slows", "behind", "Agent#2", "then", "turns"]),
+    ("follows agent 2.Then it stops", ["follows", "Agent#2", "then", "it", "stops"]),
+    ("at 3.5 m/s", ["at", "3.5", "m", "s"]),
     ("the colour of the kerb", ["the", "color", "of", "the", "curb"]),
     ("makes a uturn", ["makes", "a", "u", "turn"]),
     ("makes a u-turn", ["makes", "a", "u", "turn"]),

@@ -90,6 +90,7 @@ SPLIT_ALIASES = {"train": "train", "training": "train", "val": "val", "valid": "
 MAX_CHARS = 300
 MACHINE_PREFIX = "machine:"
 FORMAT_VERSION = 1
+REJECTED_FILE = "rejected.csv"
 SUMMARY_FILE = "captions.json"
 NO_WORDS = ("no letter or digit after normalisation (only punctuation, symbols or "
             "invisible characters)")
@@ -215,11 +216,16 @@ def _clip(s: str, n: int = 80) -> str:
     return s if len(s) <= n else s[: n - 3] + "..."
 
 
+_TIME = re.compile(r"\+?(?:[0-9]+\.?[0-9]*|\.[0-9]+)(?:[eE][+-]?[0-9]+)?")
+
+
 def _parse_time(s: str) -> float | None:
     s = s.strip()
     if not s:
         return None
-    v = float(s)  # ValueError for non-numbers
+    if not _TIME.fullmatch(s):  # float() also takes "1_0" and non-ASCII digits ("\u0663")
+        raise ValueError(s)
+    v = float(s)
     if not math.isfinite(v) or v < 0:
         raise ValueError(s)
     return v
@@ -281,7 +287,8 @@ def import_captions(csv_path: str | os.PathLike, scenes=None, *, max_chars: int 
     if _bad_bytes("".join(header)):
         raise CaptionError(f"{path}: line {first}: the header is not UTF-8")
     names = [h.strip().lower() for h in header]
-    dup = sorted({n for n in names if names.count(n) > 1})
+    # empty names (a spreadsheet's trailing empty cells) are ignored columns, not duplicates
+    dup = sorted({n for n in names if n and names.count(n) > 1})
     if dup:
         raise CaptionError(f"{path}: line {first}: duplicate columns {dup}")
     missing = [c for c in REQUIRED_COLUMNS if c not in names]
@@ -568,7 +575,9 @@ def write_captions(result: ImportResult, out: str | os.PathLike, *, overwrite: b
                    scenes=None, source_path: str | os.PathLike | None = None) -> dict[str, Any]:
     """Write the accepted captions as a captions dataset at ``out``, atomically.
 
-    Writes to a temporary sibling directory and renames it into place when complete.
+    Writes to a temporary sibling directory and renames it into place when complete. The
+    rejected rows, if any, are written beside the captions as ``rejected.csv``
+    (:func:`write_report`'s columns), so that none is lost whatever the caller prints.
     """
     from datasets import Dataset, disable_progress_bars
 
@@ -595,6 +604,9 @@ def write_captions(result: ImportResult, out: str | os.PathLike, *, overwrite: b
         ds = Dataset.from_dict(cols, features=_features())
         ds.save_to_disk(str(tmp / "final"))
         del ds
+        if result.rejections:  # every rejected row stays findable, --report or not
+            write_report(result.rejections, tmp / "final" / REJECTED_FILE)
+            summary["rejected_rows"] = REJECTED_FILE
         (tmp / "final" / SUMMARY_FILE).write_text(json.dumps(summary, indent=2, sort_keys=True))
         if out.exists():
             os.replace(out, tmp / "old")

@@ -142,6 +142,10 @@ def cmd_import(a) -> int:
                        source_path=source_path)
     except CaptionError as e:
         raise CommandError(str(e)) from None
+    if report is None and res.rejected:
+        from ..annotation.captions import REJECTED_FILE
+
+        report = str(Path(a.out) / REJECTED_FILE)  # write_captions put every rejected row there
     dt = time.perf_counter() - t
     out = {**res.summary(), "out": str(a.out), "report": report,
            "seconds": round(dt, 3), "rows_per_s": round(res.rows / t_read, 1) if t_read else 0}
@@ -150,10 +154,8 @@ def cmd_import(a) -> int:
                 if res.rejected else ""),
              f"captions dataset: {a.out}"]
     if res.rejected:
-        lines.append(f"rejected rows: {report}" if report else
-                     "pass --report FILE for the rejected rows; first ones:")
-        if not report:
-            lines += [f"  line {r.line}: {r.reason}: {r.detail}" for r in res.rejections[:5]]
+        lines.append(f"rejected rows: {report}; first ones:")
+        lines += [f"  line {r.line}: {r.reason}: {r.detail}" for r in res.rejections[:5]]
     if out.get("split_lists") is False:
         lines.append("no train/val/test.txt split lists beside the BDD-X CSV: videos split by "
                      "a hash of the video id")

@@ -129,7 +129,15 @@ def _text_lines(p: Path) -> Iterable[bytes]:
 
 def _find_bad_line(p: Path, header: bool) -> str | None:
     """The first problem of a GloVe / word2vec text file, as ``line N: what`` (or None):
-    gensim's own errors name no line and some damage (a repeated word) it lets through."""
+    gensim's own errors name no line and some damage (a repeated word) it lets through.
+    A file that cannot be read to its end (a truncated or false ``.gz``) says so."""
+    try:
+        return _scan_lines(p, header)
+    except (EOFError, OSError) as e:  # gzip.BadGzipFile is an OSError
+        return f"unreadable ({type(e).__name__}: {e}; a truncated download?)"
+
+
+def _scan_lines(p: Path, header: bool) -> str | None:
     dim = count = None
     seen: dict[str, int] = {}
     n = 0
@@ -170,8 +178,14 @@ def _load_npy_dir(d: Path):
     if len(npys) != 1 or len(parqs) != 1:
         raise VectorsError(f"{d}: expected one .npy matrix and one .parquet word index, found "
                            f"{[p.name for p in npys + parqs]}")
-    mat = np.load(npys[0], mmap_mode="r", allow_pickle=False)
-    table = pq.read_table(parqs[0])
+    try:
+        mat = np.load(npys[0], mmap_mode="r", allow_pickle=False)
+    except (ValueError, OSError, EOFError) as e:  # truncated, a bad header, object dtype
+        raise VectorsError(f"{npys[0]}: not a readable .npy matrix ({e})") from None
+    try:
+        table = pq.read_table(parqs[0])
+    except (OSError, ValueError) as e:  # pyarrow's ArrowInvalid is a ValueError
+        raise VectorsError(f"{parqs[0]}: not a readable parquet word index ({e})") from None
     col = "index" if "index" in table.column_names else table.column_names[0]
     words = table.column(col).to_pylist()
     if any(not isinstance(w, str) for w in words):
@@ -214,14 +228,17 @@ def _load_text_or_bin(p: Path, cache: Path | None):
     binary = p.suffix == ".bin"
     header = False
     if not binary:
-        parts = _first_line(p).split()
+        try:
+            parts = _first_line(p).split()
+        except (EOFError, OSError) as e:
+            raise VectorsError(f"{p}: unreadable ({type(e).__name__}: {e})") from None
         header = len(parts) == 2 and all(x.isdigit() for x in parts)
         if len(parts) < 2:
             raise VectorsError(f"{p}: line 1 is not 'word v1 ... vD' nor a word2vec header")
     try:
         kv = KeyedVectors.load_word2vec_format(str(p), binary=binary, no_header=not header
                                                and not binary, unicode_errors="strict")
-    except (ValueError, EOFError, UnicodeDecodeError) as e:
+    except (ValueError, EOFError, UnicodeDecodeError, OSError) as e:  # OSError: a bad gzip
         bad = None if binary else _find_bad_line(p, header)
         if bad is not None:
             raise VectorsError(f"{p}: {bad}") from e
@@ -294,9 +311,21 @@ def _rng(seed: int, word: str) -> np.random.Generator:
 
 
 def lookup(kv, word: str) -> np.ndarray | None:
+    """The vector of ``word``: the exact key, else any casing of it (the tokens are lower
+    case; a cased file such as GloVe 840B or word2vec may hold only "Car"): the first row,
+    in the file's order (most frequent first in GloVe and word2vec), whose key lower-cases
+    to it."""
     i = kv.key_to_index.get(word)
     if i is None:
         i = kv.key_to_index.get(word.lower())
+    if i is None:
+        folded = getattr(kv, "_nlcap_folded", None)  # built once per vectors object
+        if folded is None:
+            folded = {}
+            for j, k in enumerate(map(str.lower, kv.index_to_key)):
+                folded.setdefault(k, j)
+            kv._nlcap_folded = folded
+        i = folded.get(word.lower())
     return None if i is None else np.asarray(kv.vectors[i], np.float32)
 
 

@@ -95,11 +95,12 @@ _TRANSLATE = str.maketrans({
     "\u2010": "-", "\u2011": "-", "\u2012": "-", "\u2013": "-", "\u2014": "-", "\u2212": "-",
     "#": " # ", "/": " / ", "(": " ( ", ")": " ) ", "[": " [ ", "]": " ] ",
 })
-# one pass: punctuation glued between two words or to the start of a word -> a space
+# one pass: punctuation glued between two words (or a number and a word: "agent 2,then")
+# or to the start of a word -> a space
 # (but not the period after a single letter that a letter and a period follow: "u.s.",
 # "e.g.", "a.m." stay whole); letters|digits -> a space
 # (but not before ordinal suffixes: "2nd" stays)
-_SPLITS = re.compile(r"(?:(?<=[^\W\d_])|(?<!\S))"
+_SPLITS = re.compile(r"(?:(?<=[^\W_])|(?<!\S))"
                      r"(?!(?<![^\W_][^\W\d_])(?<=[^\W\d_])\.(?=[^\W\d_]\.))"
                      r"[.,;:!?]+(?=[^\W\d_])|(?<=[^\W\d_])(?=\d)"
                      r"|(?<=\d)(?=[^\W\d_])(?!(?:st|nd|rd|th)\b)")
