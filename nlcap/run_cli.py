@@ -1,4 +1,4 @@
-"""Subcommands ``train``, ``evaluate``, ``table`` and ``sample``."""
+"""Subcommands ``train``, ``evaluate``, ``table``, ``sample`` and ``predict``."""
 
 from __future__ import annotations
 
@@ -86,6 +86,28 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--plot", help="PNG file")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_sample)
+
+    p = sub.add_parser("predict", help="write world-frame predictions of a split (parquet)",
+                       description="Predict every scene of a split and write one row per "
+                       "(scene, agent, sample) in the dataset's world frame: the Argoverse 2 "
+                       "challenge's columns (scenario_id, track_id, probability, "
+                       "predicted_trajectory_x/y), plus sample, focal, sentence, fixed "
+                       "(--format nlcap). See nlcap/export.py.")
+    p.add_argument("run", help="run folder (or checkpoint folder)")
+    p.add_argument("--data", required=True)
+    p.add_argument("--split", default="test", choices=["train", "val", "test", "all"])
+    p.add_argument("-n", "--n-samples", type=positive_int, default=6)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--format", choices=["nlcap", "av2"], default="nlcap",
+                   help="av2: the five challenge columns only (the model must predict 60 steps "
+                        "at 0.1 s)")
+    p.add_argument("--batch-size", type=positive_int, default=64)
+    p.add_argument("--max-scenes", type=positive_int)
+    p.add_argument("--out", required=True, help="parquet file to write")
+    p.add_argument("--overwrite", action="store_true")
+    p.add_argument("--no-progress", action="store_true")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_predict)
 
 
 def cmd_train(a: argparse.Namespace) -> int:
@@ -265,4 +287,48 @@ def cmd_sample(a: argparse.Namespace) -> int:
             print(f"sample {n}: {s['sentence']}")
         if a.plot:
             print(f"wrote {a.plot}")
+    return 0
+
+
+def cmd_predict(a: argparse.Namespace) -> int:
+    from .export import export_predictions
+    from .model import NlcapModel
+    from .train import split_indices
+
+    _quiet_transformers()
+    ds = open_dataset(a.data)
+    p = Path(a.run)
+    ck = p / "checkpoint" if (p / "checkpoint").is_dir() else p
+    if not (ck / "config.json").exists():
+        raise CommandError(f"{a.run}: no checkpoint (config.json) here")
+    out = Path(a.out)
+    if out.exists() and not a.overwrite:
+        raise UsageError(f"{out} already exists (pass --overwrite to replace it)")
+    idx = split_indices(ds)[a.split] if a.split != "all" else list(range(len(ds)))
+    if a.max_scenes:
+        idx = idx[: a.max_scenes]
+    if not idx:
+        raise CommandError(f"{ds.path}: no scenes in split {a.split!r}")
+    t = time.perf_counter()
+    bar = None
+    if not a.no_progress and sys.stderr.isatty():
+        from tqdm.auto import tqdm
+
+        bar = tqdm(total=len(idx), unit="scene", desc="predict", file=sys.stderr)
+    try:
+        model = NlcapModel.from_pretrained(ck)
+        res = export_predictions(model, ds, out, indices=idx, n_samples=a.n_samples,
+                                 seed=a.seed, fmt=a.format, batch_size=a.batch_size,
+                                 overwrite=a.overwrite, progress=bar.update if bar else None)
+    except (ValueError, FileExistsError, FileNotFoundError) as e:
+        raise CommandError(str(e)) from None
+    finally:
+        if bar is not None:
+            bar.close()
+    res.update(split=a.split, seconds=round(time.perf_counter() - t, 2), model=model.config.variant)
+    if a.json:
+        print(dumps_json(res))
+    else:
+        print(f"{res['rows']} rows ({res['scenes']} scenes, {res['agents']} agents x "
+              f"{res['n_samples']} samples) of {res['model']} in {res['out']}")
     return 0

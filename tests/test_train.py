@@ -549,3 +549,55 @@ def test_agent_slots_follow_the_models_max_agents(tiny, tmp_path):
     assert ts.words[i][0] == want
     assert ts.report["slots_recomputed"] == 1 and ts.report["captions_max_agents"] == 2
     assert "recomputed for 1 captions (imported with max_agents 2)" in ts.summary_line()
+
+
+def test_predict_cli_writes_world_frame_samples(tiny, tmp_path, capsys):
+    """nlcap predict: one row per (scene, agent, sample) with the Argoverse 2 challenge's
+    columns first; the rows are model.predict's world-frame samples for the same seed."""
+    import pyarrow.parquet as pq
+
+    from nlcap.cli import main
+    from nlcap.model import NlcapModel
+
+    run = tmp_path / "ours"
+    train(_cfg(tiny, run, decoder="ours", epochs=1))
+    out = tmp_path / "pred.parquet"
+    args = ["predict", str(run), "--data", str(tiny), "--split", "all", "-n", "3", "--seed", "4",
+            "--out", str(out), "--json"]
+    assert main(args) == 0
+    res = json.loads(capsys.readouterr().out)
+    tb = pq.read_table(out).to_pylist()
+    ds = load_scenes(tiny)
+    assert res["scenes"] == len(ds) and res["rows"] == len(tb) == 3 * res["agents"]
+    assert pq.read_schema(out).names[:5] == ["scenario_id", "track_id", "probability",
+                                              "predicted_trajectory_x", "predicted_trajectory_y"]
+    model = NlcapModel.from_pretrained(run / "checkpoint")
+    want = model.predict(ds.scenes(range(len(ds))), 3, seed=4)
+    rows = iter(tb)
+    for p, s in zip(want, ds.scenes(range(len(ds)))):
+        for a, tid in enumerate(p.track_ids):
+            for j in range(3):
+                r = next(rows)
+                assert (r["scenario_id"], r["track_id"], r["sample"]) == (s.scenario_id, tid, j)
+                assert r["probability"] == pytest.approx(1 / 3)
+                np.testing.assert_allclose(r["predicted_trajectory_x"], p.trajectories[a, j, :, 0],
+                                           atol=1e-6)
+                np.testing.assert_allclose(r["predicted_trajectory_y"], p.trajectories[a, j, :, 1],
+                                           atol=1e-6)
+                assert r["sentence"] == " ".join(p.sentences[a][j])
+                assert r["focal"] == (p.agent_index[a] == s.focal)
+                # world frame: the first predicted step is next to the agent's t = 0 position
+                here = s.positions[p.agent_index[a], s.n_past - 1]
+                assert np.hypot(r["predicted_trajectory_x"][0] - here[0],
+                                r["predicted_trajectory_y"][0] - here[1]) < 5.0
+    # the same call writes the same file; an existing file needs --overwrite
+    assert main(args) == 2
+    assert main(args + ["--overwrite"]) == 0
+    capsys.readouterr()
+    assert pq.read_table(out).to_pylist() == tb
+    # the challenge's format takes 60 steps at 0.1 s: this model predicts 12
+    assert main(args[:-1] + ["--format", "av2", "--out", str(tmp_path / "av2.parquet")]) == 1
+    assert "scores 60 future steps" in capsys.readouterr().err
+    from nlcap.export import AV2_COLUMNS, _schema
+
+    assert tuple(_schema("av2").names) == AV2_COLUMNS

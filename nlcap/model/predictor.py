@@ -854,7 +854,8 @@ class NlcapModel(PreTrainedModel):
     @torch.no_grad()
     def predict(self, scenes: Sequence, n_samples: int | None = None,
                 descriptions: Sequence | None = None, *, seed: int | None = None,
-                greedy: bool = False, batch_size: int = 64) -> list[ScenePrediction]:
+                greedy: bool = False, batch_size: int = 64,
+                generator: torch.Generator | None = None) -> list[ScenePrediction]:
         """Predict Scenes (any mix with the model's future length): world-frame trajectories,
         sentences and attention per selected agent. ``descriptions``: see
         :meth:`encode_descriptions` (the decoder conditions on them instead of sampling).
@@ -862,7 +863,9 @@ class NlcapModel(PreTrainedModel):
         ``batch_size``): one random stream serves the whole call, batch after batch, so a
         scene's samples also depend on the scenes batched before and with it (as with any
         batched sampler); to reproduce one scene's samples alone, predict it alone with its
-        seed. Runs in eval mode.
+        seed. ``generator`` instead of ``seed``: a stream that the caller carries on across
+        calls (:func:`nlcap.export.export_predictions` predicts chunk after chunk with
+        one). Runs in eval mode.
         """
         from ..data import collate
 
@@ -872,7 +875,9 @@ class NlcapModel(PreTrainedModel):
         for s in scenes:
             self.check_time_base(s.n_past, s.dt, f"scene {s.scenario_id!r}")
         enc = self.encode_descriptions(scenes, descriptions)
-        gen = None
+        if seed is not None and generator is not None:
+            raise ValueError("give seed or generator, not both")
+        gen = generator
         if seed is not None:
             gen = torch.Generator(device=self.device)
             gen.manual_seed(int(seed))
