@@ -322,3 +322,25 @@ def test_a_sequence_off_ten_hertz_is_bad_input(tmp_path):
     assert rc == 0
     assert main(["convert", "--source", "womd", str(f), "--out", str(tmp_path / "p"),
                  "--step-tolerance", "1"]) == 2
+
+
+def test_a_scenario_converted_twice_is_refused_or_counted(tmp_path):
+    """Two files of one scenario id (the same sequence in two folders; for WOMD, validation
+    and validation_interactive together) gave two scenes of one id, silently: index_of and
+    every join by id then took the first."""
+    from nlcap.sources import convert
+
+    for sub in ("a", "b"):
+        (tmp_path / "in" / sub).mkdir(parents=True)
+        _write(tmp_path / "in" / sub / "7.csv", _seq())
+    _write(tmp_path / "in" / "b" / "8.csv", _seq())
+    with pytest.raises(BadInput, match=r"b/7\.csv: scenario id 7 already converted from a/7\.csv"):
+        convert(reader, tmp_path / "in", tmp_path / "o")
+    rep = convert(reader, tmp_path / "in", tmp_path / "o", skip_bad=True)
+    s = rep.summary()
+    assert (s["read"], s["converted"], s["skipped"], s["scenes"]) == (3, 2, 1, 2)
+    assert rep.skipped == [{"item": "b/7.csv", "kind": "unusable",
+                            "reason": "scenario id 7 already converted from a/7.csv"}]
+    from nlcap.data import load_scenes
+
+    assert sorted(sc.scenario_id for sc in load_scenes(tmp_path / "o")) == ["7", "8"]

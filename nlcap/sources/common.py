@@ -464,6 +464,32 @@ class ConvertReport:
         os.replace(tmp, path)
 
 
+def _drop_duplicates(r: ItemResult, seen: dict[str, str], skip_bad: bool) -> None:
+    """A scenario id already written (the same scenario twice: say WOMD's validation and
+    validation_interactive files converted together) is refused, or with ``skip_bad`` left
+    out and counted as a skipped window (an item left with no scene is skipped whole):
+    scenes are found, joined with captions and scored by their id."""
+    if r.skipped:
+        return
+    kept, dups = [], []
+    for sc in r.scenes:
+        first = seen.get(sc.scenario_id)
+        if first is None:
+            seen[sc.scenario_id] = r.item
+            kept.append(sc)
+            continue
+        why = f"scenario id {sc.scenario_id} already converted from {first}"
+        if not skip_bad:
+            raise BadItem(f"{r.item}: {why} (the same scenario twice? --skip-bad keeps the "
+                          "first)")
+        dups.append((sc.scenario_id, why))
+    if dups and not kept:  # nothing new in this item: skipped whole, with the reason
+        r.error = dups[0][1] + (f" (and {len(dups) - 1} more)" if len(dups) > 1 else "")
+    else:
+        r.window_skips.extend(dups)
+    r.scenes = kept
+
+
 def convert(reader: Reader, path: str | os.PathLike, out: str | os.PathLike, *,
             window: Window = Window(), skip_bad: bool = False, workers: int = 1,
             options: dict[str, Any] | None = None, overwrite: bool = False,
@@ -484,9 +510,12 @@ def convert(reader: Reader, path: str | os.PathLike, out: str | os.PathLike, *,
     rep.run_notes = reader.notes(options)
     conv: dict[str, Any] = {}
 
+    seen: dict[str, str] = {}  # scenario id -> the item that gave it
+
     def scenes() -> Iterator[Scene]:
         units = reader.units(Path(path), options)
         for r in _iter_results(reader, units, window, options, workers):
+            _drop_duplicates(r, seen, skip_bad)
             rep.add(r)
             if r.bad and not skip_bad:
                 raise bad_from_result(r)
