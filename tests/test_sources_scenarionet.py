@@ -323,6 +323,7 @@ def test_scenario_token_becomes_a_json_value(tmp_path):
 
     for k, tok in enumerate((b"abc", np.int64(7), np.str_("t"), None)):
         d = _scenario()
+        d["id"] = f"syn-{k}"
         d["metadata"]["scenario_token"] = tok
         (s,) = list(reader.scenes(_dump(tmp_path / f"t{k}.pkl", d)))
         assert s.meta["scenario_token"] == (tok.decode() if isinstance(tok, bytes) else
@@ -345,3 +346,21 @@ def test_a_track_without_heading_gets_it_from_its_positions(tmp_path):
     assert s.meta["heading_from_positions"] == ["car1"]
     assert "heading_from_positions" not in list(reader.scenes(_dump(tmp_path / "g.pkl",
                                                                     _scenario())))[0].meta
+
+
+def test_finer_types_from_the_track_metadata(tmp_path):
+    """nuScenes buses, trucks and motorcycles arrive as VEHICLE / CYCLIST; their own class in
+    the track's metadata gives the Scene's bus / truck / motorcycle."""
+    d = _scenario()
+    d["tracks"]["car1"]["metadata"]["type"] = "vehicle.bus.rigid"
+    d["tracks"]["ego"]["metadata"]["type"] = "vehicle.car"
+    (s,) = list(reader.scenes(_dump(tmp_path / "t.pkl", d)))
+    types = dict(zip(s.track_ids, s.agent_types))
+    assert types == {"ego": "vehicle", "car1": "bus", "ped": "pedestrian"}
+    d["tracks"]["car1"].update(type="CYCLIST")
+    d["tracks"]["car1"]["metadata"]["type"] = "vehicle.motorcycle"
+    (s,) = list(reader.scenes(_dump(tmp_path / "t.pkl", d)))
+    assert dict(zip(s.track_ids, s.agent_types))["car1"] == "motorcycle"
+    d["tracks"]["car1"]["metadata"]["type"] = "vehicle.truck"  # a CYCLIST stays one
+    (s,) = list(reader.scenes(_dump(tmp_path / "t.pkl", d)))
+    assert dict(zip(s.track_ids, s.agent_types))["car1"] == "cyclist"

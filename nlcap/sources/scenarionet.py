@@ -32,7 +32,10 @@ more. Focal candidates: ``tracks_to_predict``, then ``objects_of_interest``, the
 
 Agent types (MetaDrive's): VEHICLE, PEDESTRIAN, CYCLIST as such; TRAFFIC_CONE,
 TRAFFIC_BARRIER, TRAFFIC_OBJECT, TRAFFIC_LIGHT, OTHER, UNSET, UNKNOWN -> unknown; anything
-else is bad input. Lanes: every ``LANE_*`` map feature (centerline = polyline x, y); no
+else is bad input. Where a track's ``metadata["type"]`` holds the source's finer class, a
+VEHICLE that is a ``vehicle.bus*`` / ``vehicle.truck*`` becomes ``bus`` / ``truck`` and a
+CYCLIST that is a ``vehicle.motorcycle`` becomes ``motorcycle`` (nuScenes names; the
+Scene contract has these types). Lanes: every ``LANE_*`` map feature (centerline = polyline x, y); no
 intersection flag or turn direction is given (``unknown``).
 """
 
@@ -64,6 +67,21 @@ OBJECT_TYPES = {
     "TRAFFIC_CONE": "unknown", "TRAFFIC_BARRIER": "unknown", "TRAFFIC_OBJECT": "unknown",
     "TRAFFIC_LIGHT": "unknown", "OTHER": "unknown", "UNSET": "unknown", "UNKNOWN": "unknown",
 }
+# the dataset's own finer class (a track's metadata["type"], e.g. nuScenes'
+# "vehicle.bus.rigid") where the Scene contract has one: prefix -> (MetaDrive type, type)
+_FINER = (("vehicle.bus", "VEHICLE", "bus"), ("vehicle.truck", "VEHICLE", "truck"),
+          ("vehicle.motorcycle", "CYCLIST", "motorcycle"))
+
+
+def _refined_type(typ: str, md: Any) -> str:
+    fine = md.get("type") if isinstance(md, dict) else None
+    if isinstance(fine, str):
+        for prefix, coarse, name in _FINER:
+            if typ == coarse and fine.startswith(prefix):
+                return name
+    return OBJECT_TYPES[typ]
+
+
 # dataset name in metadata -> (observed steps, future steps) at 10 Hz
 PROTOCOLS = {"nuscenes": (21, 60), "waymo": (11, 80), "av2": (50, 60), "argoverse2": (50, 60),
              "nuplan": (21, 80)}
@@ -265,7 +283,7 @@ def scenario_log(path: Path, d: Any) -> Log:
         typ = str(tr["type"])
         if typ not in OBJECT_TYPES:
             raise BadInput(path, f"unknown object type {typ!r}", where)
-        types.append(OBJECT_TYPES[typ])
+        types.append(_refined_type(typ, tr.get("metadata")))
     assert pos is not None and valid is not None
     if no_heading:  # from the positions, causally (as readers without headings do), not 0
         k = np.asarray(no_heading)
