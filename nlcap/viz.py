@@ -21,14 +21,37 @@ def _plt():
     return plt
 
 
-def draw_scene(ax, scene: Scene, samples: np.ndarray | None = None, radius: float = 50.0,
-               title: str | None = None) -> None:
-    """Draw one scene in world coordinates on a matplotlib axis.
+def _extent(scene: Scene, samples: np.ndarray | None, margin: float, least: float):
+    """Centre and half-width of a square view around the agents' valid positions (past and
+    future) and the samples, at least ``least`` metres."""
+    pts = [scene.positions[scene.valid]]
+    if samples is not None:
+        pts.append(np.asarray(samples, np.float64).reshape(-1, 2))
+    p = np.concatenate(pts) if pts else np.zeros((1, 2))
+    p = p[np.isfinite(p).all(1)]
+    if not len(p):
+        t0 = scene.n_past - 1
+        return scene.positions[scene.focal, t0].astype(np.float64), least
+    lo, hi = p.min(0), p.max(0)
+    return (lo + hi) / 2, max(least, float((hi - lo).max()) / 2 + margin)
 
-    ``samples``: optional predicted trajectories ``[A, N, Tf, 2]`` (world frame) drawn thin.
+
+def draw_scene(ax, scene: Scene, samples: np.ndarray | None = None,
+               radius: float | None = None, title: str | None = None,
+               legend: bool = False) -> None:
+    """Draw one scene in world coordinates on a matplotlib axis: lanes (junction lanes in
+    sand), each agent's past (solid), ground-truth future (dashed), position at t = 0 (dot,
+    labelled ``slot-or-index: track id``).
+
+    ``samples``: optional predicted trajectories ``[A, N, Tf, 2]`` (world frame) drawn thin,
+    each ending in a small cross. ``radius``: half-width of the view around the focal agent;
+    None (the default) fits the agents and samples with a 10 m margin (at least 20 m).
     """
     t0 = scene.n_past - 1
-    cx, cy = scene.positions[scene.focal, t0]
+    if radius is None:
+        (cx, cy), radius = _extent(scene, samples, 10.0, 20.0)
+    else:
+        cx, cy = scene.positions[scene.focal, t0]
     for ln in scene.lanes:
         c = ln.centerline
         ax.plot(c[:, 0], c[:, 1], color="#b0b0b0" if not ln.is_intersection else "#d9c89e",
@@ -56,7 +79,19 @@ def draw_scene(ax, scene: Scene, samples: np.ndarray | None = None, radius: floa
                         xytext=(3, 3), textcoords="offset points", zorder=5)
         if samples is not None and i < len(samples):
             for s in samples[i]:
-                ax.plot(s[:, 0], s[:, 1], color=col, lw=0.6, alpha=0.6, zorder=2)
+                if not np.isfinite(s).all() or not np.abs(s).any():
+                    continue  # an agent without samples (not among the selected)
+                ax.plot(s[:, 0], s[:, 1], color=col, lw=0.7, alpha=0.7, zorder=2)
+                ax.scatter([s[-1, 0]], [s[-1, 1]], color=col, marker="x", s=10, lw=0.8,
+                           alpha=0.8, zorder=2)
+    if legend:
+        from matplotlib.lines import Line2D
+
+        ax.legend(handles=[Line2D([], [], color="k", lw=2.0, label="past"),
+                           Line2D([], [], color="k", lw=1.2, ls="--", label="future (truth)"),
+                           Line2D([], [], color="k", lw=0.7, marker="x", markersize=4,
+                                  label="samples")],
+                  loc="upper right", fontsize=7, framealpha=0.8)
     ax.set_xlim(cx - radius, cx + radius)
     ax.set_ylim(cy - radius, cy + radius)
     ax.set_aspect("equal")
@@ -87,40 +122,61 @@ def plot_scenes(scenes: Sequence[Scene], out: str | Path, cols: int = 2,
 
 
 def plot_samples(scene: Scene, pred, out: str | Path, agent: int = 0) -> Path:
-    """Scene with sampled trajectories, plus the token-attention strip of each sentence.
+    """Scene with sampled trajectories (left), and for one agent slot (``agent``, default
+    the focal agent) each sample's sentence with its token attention (right): a strip per
+    sample, tokens (rows) against future time (columns), on one colour scale from 0 to 1
+    (the weights over a sentence's tokens sum to 1 at each step), as in the paper's figure.
 
-    ``pred`` is a :class:`nlcap.model.predictor.ScenePrediction` (world frame). The strips
-    show, for the chosen agent slot, the attention over tokens (rows) at each future step
-    (columns), as in the paper's figure.
+    ``pred`` is a :class:`nlcap.model.predictor.ScenePrediction` (world frame).
     """
     plt = _plt()
     n = pred.trajectories.shape[1]
     has_att = pred.token_attention is not None and pred.sentences is not None
-    rows = 1 + (n if has_att else 0)
-    fig = plt.figure(figsize=(7, 5 + (1.1 * n if has_att else 0)))
-    gs = fig.add_gridspec(rows, 1, height_ratios=[5] + [1.1] * (rows - 1))
-    ax = fig.add_subplot(gs[0])
     sel = pred.agent_index
     samples = np.zeros((scene.n_agents, n, scene.n_future, 2))
     for k, a in enumerate(sel):
         samples[a] = pred.trajectories[k]
-    draw_scene(ax, scene, samples=samples[: scene.n_agents])
-    if has_att:
+    if not has_att:
+        fig, ax = plt.subplots(figsize=(6.5, 6.5))
+        draw_scene(ax, scene, samples=samples, legend=True)
+    else:
+        # each strip as tall as its tokens: long sentences keep readable labels
+        rows = [max(3, min(pred.token_attention.shape[-1], len(w) + 2))
+                for w in pred.sentences[agent]]
+        fig = plt.figure(figsize=(13, max(6.5, 0.13 * sum(rows) + 0.45 * n + 1.0)))
+        gs = fig.add_gridspec(n, 2, width_ratios=[1.3, 1.0], height_ratios=rows, wspace=0.3,
+                              hspace=0.9)
+        ax = fig.add_subplot(gs[:, 0])
+        draw_scene(ax, scene, samples=samples, legend=True)
+        dt = float(scene.dt)
+        who = f"agent {sel[agent] + 1}" + (" (focal)" if sel[agent] == scene.focal else "")
+        im, strips = None, []
         for s in range(n):
-            axs = fig.add_subplot(gs[1 + s])
+            axs = fig.add_subplot(gs[s, 1])
+            strips.append(axs)
             words = pred.sentences[agent][s]
             att = np.asarray(pred.token_attention[agent, s])  # [T, M]
-            m = max(1, len(words) + 2)
-            axs.imshow(att[:, :m].T, aspect="auto", cmap="viridis", vmin=0,
-                       vmax=max(float(att[:, :m].max()), 1e-6))
+            m = max(1, min(att.shape[1], len(words) + 2))
+            tf = att.shape[0]
+            im = axs.imshow(att[:, :m].T, aspect="auto", cmap="viridis", vmin=0.0, vmax=1.0,
+                            interpolation="nearest", extent=(0.5 * dt, (tf + 0.5) * dt,
+                                                             m - 0.5, -0.5))
             axs.set_yticks(range(m))
-            axs.set_yticklabels(["<bos>"] + list(words) + ["<eos>"], fontsize=6)
-            axs.set_xticks([])
-            axs.set_title(f"sample {s}: {' '.join(words) or '(empty)'}", fontsize=7)
-        fig.axes[-1].set_xlabel("future step")
-    fig.tight_layout()
+            axs.set_yticklabels((["<bos>"] + list(words) + ["<eos>"])[:m], fontsize=6)
+            axs.tick_params(axis="x", labelsize=6)
+            if s < n - 1:
+                axs.set_xticklabels([])
+            fixed = " (given)" if pred.fixed[agent] else ""
+            axs.set_title(f"sample {s}{fixed}: {' '.join(words) or '(no words)'}", fontsize=7,
+                          loc="left")
+        axs.set_xlabel("future time (s)", fontsize=7)
+        cb = fig.colorbar(im, ax=strips, fraction=0.03, pad=0.02, aspect=60)
+        cb.set_label("token attention", fontsize=7)
+        cb.ax.tick_params(labelsize=6)
+        fig.suptitle(f"{scene.scenario_id}: {n} samples; sentences and attention of {who}",
+                     fontsize=9)
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, dpi=100)
+    fig.savefig(out, dpi=110, bbox_inches="tight")
     plt.close(fig)
     return out
