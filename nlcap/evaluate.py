@@ -105,7 +105,8 @@ def evaluate(ds: SceneDataset, model=None, *, split: str = "test", seed: int = 0
     per: dict[str, list] = {k: [] for k in ("ade1i", "fde1i", "ade3i", "fde3i", "ade1a", "fde1a",
                                             "ade3a", "fde3a", "ent", "ent_paper", "ent_pad", "ent_joint",
                                             "nll", "ade3_desc", "fde3_desc", "ade3_ref", "fde3_ref",
-                                            "ade3_empty", "fde3_empty", "fde3_ref_all")}
+                                            "ade3_empty", "fde3_empty", "fde3_ref_all",
+                                            "att_peak", "att_uniform")}
     gen_words: list[list[str]] = []
     gen_samples: list[list[list[str]]] = []
     ref_words: list[list[str]] = []
@@ -124,6 +125,15 @@ def evaluate(ds: SceneDataset, model=None, *, split: str = "test", seed: int = 0
             out = model(b, n_samples, generator=g, noise_scale=noise_scale)
             pred = out.trajectories.numpy()
         sampled_ids = out.token_ids.numpy() if out is not None and lang else None
+        if lang and model.config.token_attention and out.token_attention is not None:
+            # how peaked the token attention is: per agent-sample, the mean over future
+            # steps of its largest weight, beside what uniform weights over the same
+            # tokens (<bos>, words, <eos>) would give, 1 / k
+            k = (out.token_ids != model.config.pad_id).sum(-1).numpy()  # [B, A, N]
+            peak = out.token_attention.amax(-1).mean(-1).numpy()  # [B, A, N]
+            ok = am[..., None] & (k > 0)
+            per["att_peak"].append(peak[ok])
+            per["att_uniform"].append(1.0 / k[ok])
         for hname, h, tag in (("1s", hz["1s"], "1"), ("3s", hz["3s"], "3")):
             for conv, c in (("independent", "i"), ("argoverse", "a")):
                 ade, fde = M.min_ade_fde(pred, fut, fv, h, conv)
@@ -238,6 +248,11 @@ def evaluate(ds: SceneDataset, model=None, *, split: str = "test", seed: int = 0
                               [[" ".join(r) for r in rs] for rs in ref_all])
             res["bleu"], res["bleu_signature"] = b["bleu"], b["signature"]
             res["content_word_recall"] = M.content_word_recall(gen_words, ref_all)[0]
+    if cat["att_peak"].size:
+        res["token_attention_peak"] = float(cat["att_peak"].mean())
+        res["token_attention_peak_uniform"] = float(cat["att_uniform"].mean())
+        # the share of agent-samples whose peak is at least 1.5x the uniform weight
+        res["token_attention_peaked"] = float((cat["att_peak"] >= 1.5 * cat["att_uniform"]).mean())
     if cat["fde3_desc"].size:
         # the agents with a reference description only, so that rows compare on them
         res["described_agents"] = int(np.isfinite(cat["fde3_desc"]).sum())

@@ -178,6 +178,10 @@ def test_language_model_trains_and_evaluates(tiny, tmp_path):
               "entropy_joint", "info_gain_joint_bits"):
         assert np.isfinite(res[k]), k
     assert res["entropy_units"] == "nats"
+    # how peaked the token attention is, beside uniform weights over the same tokens: a
+    # maximum is never below the mean weight 1 / k
+    assert res["token_attention_peak_uniform"] <= res["token_attention_peak"] <= 1.0
+    assert 0.0 <= res["token_attention_peaked"] <= 1.0
     # determinism for a seed
     assert evaluate_run(str(tmp_path / "ours"), ds, split="all") == res
     assert res["noise_scale"] == 1.0
