@@ -359,6 +359,19 @@ def evaluate_focal(ds, model=None, k: int = K, seed: int = 0, batch_size: int = 
 
 
 # ----------------------------------------------------------------------------- run
+def _code_fingerprint() -> str:
+    """A hash of the nlcap package's Python sources: the key of a reusable training run
+    includes it, so that a run trained by other code is never reported as this code's."""
+    import nlcap
+
+    h = hashlib.sha256()
+    root = Path(nlcap.__file__).parent
+    for f in sorted(root.rglob("*.py")):
+        h.update(str(f.relative_to(root)).encode())
+        h.update(f.read_bytes())
+    return h.hexdigest()[:16]
+
+
 def _train_row(st: Settings, info: dict[str, Any], row: str, log=print):
     import torch
 
@@ -371,6 +384,7 @@ def _train_row(st: Settings, info: dict[str, Any], row: str, log=print):
                       seed=st.seed, n_samples=st.train_samples, gan=st.gan, progress=False,
                       out="", **over)
     doc = {k: v for k, v in asdict(cfg).items() if k != "out"}
+    doc["code"] = _code_fingerprint()  # a run of other code is not reused
     rkey = hashlib.sha256(json.dumps(doc, sort_keys=True, default=str).encode()).hexdigest()[:12]
     out = Path(st.work) / "runs" / f"{info['split']}-{row}-{rkey}"
     cfg.out = str(out)
@@ -488,6 +502,11 @@ def format_table(doc: dict[str, Any]) -> str:
         k = "K=1" if r["model"] == "constant_velocity" else f"K={doc['settings']['k']}"
         lines.append(f"{r['model'] + ' (' + k + ')':22s}" + "".join(
             f"{_cell(r['splits'].get(s)):>{w}s}" for s in splits) + f"{_cell(r.get('avg')):>{w}s}")
+    reused = [f"{r['model']}/{sp}" for r in doc["rows"] for sp, v in r["splits"].items()
+              if v.get("reused")]
+    if reused:
+        lines.append(f"reused runs (trained earlier by the same code and settings; their "
+                     f"training time is not in 'seconds'): {', '.join(reused)}")
     lines.append(f"-- published, K=20 ({doc['published_source']})")
     for r in doc["published"]:
         lines.append(f"{r['model']:22s}" + "".join(

@@ -5,7 +5,11 @@
 Simulates windows with :mod:`nlcap.sources.sumo` (or reads a simulated dataset with
 ``--data``), runs the filters of :mod:`nlcap.annotation.synthetic` and compares, per agent
 that the labeller describes, the tokens of the *future* segments (every filter's output,
-before the description chain picks a few) with ``scene.meta["sumo"]``:
+before the description chain picks a few) with ``scene.meta["sumo"]``. Agents it does not
+describe (the paper's rule: static, too short, not valid at t = 0) are left out of
+``precision`` / ``recall`` / ``support``; ``recall_every_agent`` counts their truth as
+misses too (a queue of vehicles standing at a light holds most of SUMO's stops), and
+``dont_care_predicted`` counts the predictions scored neither way:
 
 ==================  ==========================================================================
 token               SUMO truth (future = window steps t0+1 .. T-1, t0 = n_past - 1)
@@ -381,6 +385,8 @@ def score(scenes, ann: syn.Annotation, cfg: syn.SyntheticConfig):
     fn = defaultdict(int)
     dtp = defaultdict(int)
     dfp = defaultdict(int)
+    dc_pred = defaultdict(int)  # predictions that are neither true nor false: don't care
+    fn_skip = defaultdict(int)  # SUMO's truth on agents the labeller does not describe
     examples = defaultdict(list)
     n_eval = n_skip = n_nomap = 0
     for si, sc in enumerate(scenes):
@@ -388,6 +394,9 @@ def score(scenes, ann: syn.Annotation, cfg: syn.SyntheticConfig):
         for a in range(sc.n_agents):
             if ann.reasons[si][a] not in (0, syn.REASONS.index("no_tokens")):
                 n_skip += 1
+                for p in tr[a][0]:  # an agent it skips (static, too short) misses these
+                    if ann.has_map[si] or _key(p) not in syn.LANE_TOKENS:
+                        fn_skip[_key(p)] += 1
                 continue
             n_eval += 1
             pos, dc = tr[a]
@@ -404,6 +413,8 @@ def score(scenes, ann: syn.Annotation, cfg: syn.SyntheticConfig):
                 elif p not in dc:
                     fp[_key(p)] += 1
                     examples[("fp", _key(p))].append((sc.scenario_id, a))
+                else:
+                    dc_pred[_key(p)] += 1
             for p in pos:
                 if p not in pred:
                     fn[_key(p)] += 1
@@ -432,9 +443,12 @@ def score(scenes, ann: syn.Annotation, cfg: syn.SyntheticConfig):
     for t in EVAL_TOKENS:
         sup = tp[t] + fn[t]
         npred = tp[t] + fp[t]
+        all_sup = sup + fn_skip[t]
         table[t] = {"precision": round(tp[t] / npred, 4) if npred else None,
                     "recall": round(tp[t] / sup, 4) if sup else None,
-                    "support": sup, "predicted": npred}
+                    "support": sup, "predicted": npred, "dont_care_predicted": dc_pred[t],
+                    "recall_every_agent": round(tp[t] / all_sup, 4) if all_sup else None,
+                    "support_every_agent": all_sup}
     desc = {}
     for t in EVAL_TOKENS:
         n = dtp[t] + dfp[t]
@@ -477,13 +491,14 @@ def main(argv=None) -> int:
         print(json.dumps({**table, "descriptions": desc, "info": info}, indent=1))
     else:
         print(f"{'token':16s} {'precision':>9s} {'recall':>7s} {'support':>8s} {'predicted':>9s}"
-              f" {'goal':>5s}  desc.prec")
+              f" {'goal':>5s}  desc.prec  dont_care  recall_every_agent (support)")
         fmt = lambda v: "   -" if v is None else f"{v:.3f}"  # noqa: E731
         for tk, r in table.items():
             g = GOALS.get(tk)
             print(f"{tk:16s} {fmt(r['precision']):>9s} {fmt(r['recall']):>7s} {r['support']:8d} "
                   f"{r['predicted']:9d} {'' if g is None else f'{g:.2f}':>5s}  "
-                  f"{fmt(desc[tk]['precision'])}")
+                  f"{fmt(desc[tk]['precision']):>9s}  {r['dont_care_predicted']:9d}  "
+                  f"{fmt(r['recall_every_agent'])} ({r['support_every_agent']})")
         print(json.dumps(info))
     if a.examples:
         for (kind, tk), ex in sorted(examples.items()):

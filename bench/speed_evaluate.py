@@ -1,8 +1,10 @@
 """Speed of ``nlcap evaluate`` (:func:`nlcap.evaluate.evaluate`) on simulated scenes, CPU.
 
 Simulates SUMO windows (500 with --quick, else 3000), labels them with the synthetic
-language, and times the whole evaluation of a paper-sized ``ours`` model (synthetic
-vocabulary, untrained weights: the same work as a trained one) over every scene: the N = 6
+language, and times :func:`nlcap.evaluate.evaluate` in process, after a warm-up (no process
+start, imports or checkpoint loading), of a paper-sized ``ours`` model (synthetic
+vocabulary, untrained weights: its sentences are longer and name agents more often than a
+trained model's, so the decoding work is not the same) over every scene: the N = 6
 samples, the most likely sentence, the conditioned and the all-``<pad>`` samples, both min
 conventions, KDE entropy (both modes), KDE NLL, token recall and precision, the per-token
 breakdown, and the described agents decoded from their reference and from the empty

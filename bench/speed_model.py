@@ -46,8 +46,8 @@ CPU time instead of the wall clock (less disturbed still).
   global batch 32 (16 scenes per rank, the paper's 32 per optimiser step); wall clock of a
   step, between barriers, in agents of both ranks. ``train_agents_per_s_ddp2_rank32``: 32
   scenes per rank (64 per optimiser step). ``train_agents_per_s_ddp2_trainer_defaults``:
-  global batch 32 with the trainer's default settings (the step ``nlcap train`` runs on two
-  processes). ``train_agents_per_s_1proc_1thread`` is the one
+  global batch 32 (16 per rank: ``--batch-size 16`` under torchrun; the trainer's default
+  is 32 per rank) with the trainer's default settings. ``train_agents_per_s_1proc_1thread`` is the one
   process, one thread figure measured right before them, for the ratio (each rank is a
   fresh process, so the two figures see the same machine within seconds). On a machine
   whose two cores are busy with other work, two processes gain little or lose.
@@ -62,6 +62,7 @@ CPU time instead of the wall clock (less disturbed still).
 
 from __future__ import annotations
 
+import copy
 import os
 import time
 
@@ -262,6 +263,9 @@ def run(quick: bool) -> dict[str, float]:
             return _best(lambda: m(batch, 6, **kw), reps, clock)
 
     def train(m, batch, clock=time.perf_counter):
+        # on a copy: Adam's steps would otherwise change the shared model, and so what every
+        # later figure decodes (its sentences name fewer agents as it trains)
+        m = copy.deepcopy(m)
         m.train()
         opt = torch.optim.Adam(m.generator_parameters(), 1e-3)
 
@@ -276,6 +280,7 @@ def run(quick: bool) -> dict[str, float]:
         """A generator step and then a discriminator step, each with its own Adam, as
         ``nlcap train`` alternates them by batch (the discriminator's step predicts its
         fakes without gradient)."""
+        m = copy.deepcopy(m)
         m.train()
         opt_g = torch.optim.Adam(m.generator_parameters(), 1e-3)
         opt_d = torch.optim.Adam(m.discriminator_parameters(), 2.5e-4)

@@ -17,6 +17,8 @@ TABLE_ROWS = (("lstm", {"decoder": "lstm"}), ("mha", {"decoder": "mha"}),
 def add_train_args(p: argparse.ArgumentParser) -> None:
     """The flags of `nlcap train` (shared with `python -m nlcap.train` / torchrun)."""
     p.add_argument("--data", required=True, help="dataset directory (nlcap simulate/convert)")
+    p.add_argument("--val-data", help="validate on this dataset (all its scenes) instead of "
+                                      "--data's val split")
     p.add_argument("--vocab", choices=["synthetic", "natural"], default="synthetic")
     p.add_argument("--captions", help="captions dataset for --vocab natural")
     p.add_argument("--vocab-dir", help="natural vocabulary folder (nlcap vocab build)")

@@ -711,7 +711,8 @@ def config_from_args(a: argparse.Namespace) -> TrainConfig:
                 no_agent_attention=a.no_agent_attention or None, epochs=a.epochs, seed=a.seed,
                 batch_size=a.batch_size, max_train_scenes=a.max_train_scenes,
                 gan=False if a.no_gan else None, device=a.device,
-                progress=False if a.no_progress else None)
+                progress=False if a.no_progress else None,
+                val_data=getattr(a, "val_data", None))
     if a.config:
         return TrainConfig.from_yaml(a.config, **over)
     return TrainConfig(**{k: v for k, v in over.items() if v is not None})

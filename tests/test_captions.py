@@ -518,3 +518,20 @@ def test_leader_per_step_reads_both_forms():
     assert runs == ["a", "a", "a", "", "", "b", "b", "b"]
     assert leader_per_step(["x", "", "y"], 4) == ["x", "", "y", ""]
     assert leader_per_step([], 2) == ["", ""]
+
+
+def test_writer_leaves_out_a_turn_done_before_t0():
+    """A left-turn passage entered before t = 0 whose heading hardly changes afterwards
+    (+91 deg before, +8 after in a SUMO window) was captioned "turns to the left"."""
+    t = np.arange(50, dtype=np.float64)
+    straight = np.stack([8.0 * 0.1 * t, np.zeros(50)], 1)  # along +x all window
+
+    def caps(junction):
+        meta = {"sumo": {"net": {"kind": "grid", "junction_type": "priority"}, "agents": [
+            {"vehicle_id": "veh0", "vtype": "passenger", "lane_changes": [], "stops": [],
+             "junctions": [junction], "leader": [""] * 50, "yields": []}]}}
+        s = EX.make_scene("turn", [straight], meta=meta)
+        return " ".join(r["caption"] for k in range(12) for r in caption_scene(s, seed=k)[0])
+
+    assert "left" not in caps([0, 22, "left", "J"]).lower()
+    assert "left" in caps([25, 40, "left", "J"]).lower()  # a turn ahead is SUMO's record

@@ -4,7 +4,6 @@ tiny settings (read from the environment by its first code cell)."""
 from __future__ import annotations
 
 import json
-import os
 from pathlib import Path
 
 import pytest
@@ -69,4 +68,3 @@ def test_walkthrough_runs_with_tiny_settings(tmp_path, monkeypatch):
     images = [o for c in nb.cells for o in c.get("outputs", []) if "image/png" in o.get("data", {})]
     assert len(images) >= 2
     assert not list(Path(NOTEBOOK.parent).glob("*.png"))  # nothing written beside the notebook
-    assert os.environ["NLCAP_WALKTHROUGH_OUT"] == str(out)

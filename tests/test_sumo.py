@@ -124,3 +124,48 @@ def test_read_net_records_the_foes_of_an_internal_waiting_point(tmp_path):
     net = sumo.read_net(path)
     assert net.wait_foes == {":J_0_0": {":J_1_0"}}
     assert (0, 1) in net.must_yield["J"] and (1, 0) not in net.must_yield["J"]
+
+
+def test_a_lane_split_node_is_no_junction(tmp_path):
+    """netgenerate's --turn-lanes adds a node where the turn lane begins, 40 m before the
+    junction; its internal lanes were junction lanes, so passing it was recorded as going
+    straight over a junction (94 of 216 arterial junction windows) and captioned "crosses
+    the intersection" mid-block. A node with one incoming edge and straight links only is
+    a pass-through: its lanes are no intersection, and real junctions keep theirs."""
+    import xml.etree.ElementTree as ET
+
+    rng = np.random.default_rng(0)
+    args, _ = sumo._net_args("arterial", rng)
+    sumo._run([sumo._tool("netgenerate"), *args, "--seed", "1", "-o", "n.net.xml"], tmp_path)
+    net = sumo.read_net(tmp_path / "n.net.xml")
+    assert net.through  # the arterial has turn lanes, hence split nodes
+    lanes = {ln.id: ln for ln in net.lanes}
+    root = ET.parse(tmp_path / "n.net.xml").getroot()
+    edges = {ln.get("id"): e.get("id") for e in root.iter("edge") for ln in e.iter("lane")}
+    n_real = 0
+    for j in root.iter("junction"):
+        if j.get("type") == "internal":
+            continue
+        inc = {edges[x] for x in (j.get("incLanes") or "").split() if x in edges}
+        for lid in (j.get("intLanes") or "").split():
+            if lid not in lanes:
+                continue
+            assert lanes[lid].is_intersection == (len(inc) > 1), (j.get("id"), lid)
+            n_real += len(inc) > 1
+    assert n_real > 0
+
+
+def test_standing_still_all_window_is_trivial():
+    """A vehicle stopped from before the window to after it (parked, or at a red light all
+    5 s) was a "stop" window: 130 of 231 kept stop windows; the labeller calls them static."""
+    from types import SimpleNamespace
+
+    cfg = sumo.SimConfig(scenes=1)
+    t0 = 100 + cfg.n_past - 1
+    end = 100 + cfg.n_past + cfg.n_future - 1
+    ch = SimpleNamespace(speed=np.zeros((1, 400)))
+    ev = lambda stops: SimpleNamespace(junctions=[[]], lane_changes=[[]], stops=[stops])  # noqa: E731
+    assert sumo.classify(ch, ev([(50, 300)]), 0, 100, cfg) == "trivial"  # still throughout
+    assert sumo.classify(ch, ev([(t0 + 5, 300)]), 0, 100, cfg) == "stop"  # stops ahead
+    assert sumo.classify(ch, ev([(50, end - 10)]), 0, 100, cfg) == "stop"  # pulls away ahead
+    assert sumo.classify(ch, ev([(50, t0 - 1)]), 0, 100, cfg) == "trivial"  # stop in the past

@@ -605,3 +605,17 @@ def test_predict_cli_writes_world_frame_samples(tiny, tmp_path, capsys):
     from nlcap.export import AV2_COLUMNS, _schema
 
     assert tuple(_schema("av2").names) == AV2_COLUMNS
+
+
+def test_val_data_flag(tiny, tmp_path, capsys):
+    """The README and the trainer's warning named --val-data, which `nlcap train` did not
+    accept (only a YAML config could set it)."""
+    from nlcap.cli import main
+
+    val = tmp_path / "val"
+    write_scenes([make_scene(100 + i, n_agents=2, n_past=8, n_future=12) for i in range(5)], val)
+    run = tmp_path / "run"
+    assert main(["train", "--data", str(tiny), "--val-data", str(val), "--decoder", "lstm",
+                 "--epochs", "1", "--batch-size", "8", "--out", str(run), "--no-progress"]) == 0
+    state = json.loads((run / "trainer_state.json").read_text())
+    assert state["val_scenes"] == {"source": "val_data", "scenes": 5}

@@ -109,6 +109,21 @@ PHRASES: P = {
     "walk": [("walks on", "walking on"), ("keeps walking", "walking"),
              ("walks at a steady pace", "walking at a steady pace"), ("strolls", "strolling")],
 }
+#: a turn already under way at t = 0 is narrated only if the heading still changes by this
+#: much (degrees) until its end (as bench/filters.py scores turns)
+TURN_MIN_DEG = 30.0
+
+
+def _heading_change(scene, i: int, a: int, b: int) -> float:
+    """Agent ``i``'s heading change from step ``a`` to ``b`` in degrees (unwrapped; left
+    positive), over its valid steps."""
+    v = np.flatnonzero(scene.valid[i, a: b + 1]) + a
+    if len(v) < 2:
+        return 0.0
+    h = np.unwrap(np.asarray(scene.heading[i, v], np.float64))
+    return float(np.degrees(h[-1] - h[0]))
+
+
 SMALL = ["gently", "gradually", "slightly", "a little", "smoothly"]
 BIG = ["sharply", "hard", "strongly", "quickly", "abruptly"]
 TURN_TAILS = ["at {J}", "at {J}", "onto the next road", "into the side street", ""]
@@ -268,6 +283,9 @@ def plan_agent(scene, i: int, numbers: dict[int, int]) -> Plan | None:
         junction_steps = []
         for j in a.get("junctions", []):
             enter, exit_, direction = int(j[0]), int(j[1]), str(j[2])
+            if exit_ > t0 and enter <= t0 and direction in ("left", "right") \
+                    and abs(_heading_change(scene, i, t0, min(exit_, last))) < TURN_MIN_DEG:
+                continue  # the turn was all but done at t = 0: not a future turn
             if exit_ > t0:
                 step = max(enter, t0 + 1)
                 junction_steps.append(step)

@@ -187,6 +187,9 @@ class NetInfo:
     # first part of a split internal lane (a left turn's internal waiting point) -> the foe
     # internal lanes of that internal junction (its intLanes)
     wait_foes: dict[str, set[str]] = field(default_factory=dict, repr=False)
+    # internal lanes of pass-through nodes (one incoming edge, straight on only: where
+    # netgenerate adds a turn lane 40 m before a junction): no intersection, no passage
+    through: set[str] = field(default_factory=set, repr=False)
 
     def lanes_near(self, p: np.ndarray, radius: float) -> np.ndarray:
         """Indices of the lanes with a segment within ``radius`` of point ``p``."""
@@ -241,6 +244,7 @@ def read_net(path: Path) -> NetInfo:
     internal: dict[str, tuple[str, str, int]] = {}
     must_yield: dict[str, set[tuple[int, int]]] = {}
     wait_foes: dict[str, set[str]] = {}
+    through: set[str] = set()
     for j in root.iter("junction"):
         if j.get("type") == "internal":  # internal junctions (waiting points inside a junction)
             # incLanes: the internal lane that waits here first, then foe incoming lanes;
@@ -253,6 +257,10 @@ def read_net(path: Path) -> NetInfo:
         ints = (j.get("intLanes") or "").split()
         for k, lid in enumerate(ints):
             internal[lid] = (jid, via_dir.get(lid, "straight"), k)
+        inc_edges = {edge_of[x] for x in (j.get("incLanes") or "").split() if x in edge_of}
+        if len(inc_edges) == 1 and ints and all(via_dir.get(x, "straight") == "straight"
+                                                for x in ints):
+            through.update(ints)
         pairs = set()
         for r in j.iter("request"):
             i = int(r.get("index"))
@@ -273,10 +281,14 @@ def read_net(path: Path) -> NetInfo:
             internal[lid] = (jid, via_dir.get(lid, "straight"), -1)
     lanes: list[Lane] = []
     index: dict[str, int] = {}
+    # a split internal lane's parts are of one node
+    for first, second in chain_next.items():
+        if first in through or second in through:
+            through.update((first, second))
     for lid, pts in shapes.items():
-        is_int = lid in internal_lanes
+        is_int = lid in internal_lanes and lid not in through
         left = right = None
-        if not is_int:
+        if lid in edge_of:
             k = num_of[lid]
             sib = {num_of[x]: x for x in edge_lanes[edge_of[lid]]}
             left, right = sib.get(k + 1), sib.get(k - 1)
@@ -295,7 +307,7 @@ def read_net(path: Path) -> NetInfo:
         seg_a = seg_b = np.zeros((0, 2))
         seg_lane = np.zeros(0, np.int64)
     return NetInfo(lanes, index, edge_of, num_of, internal, must_yield, seg_a, seg_b, seg_lane,
-                   wait_foes=wait_foes)
+                   wait_foes=wait_foes, through=through)
 
 
 # ----------------------------------------------------------------------------- simulation
@@ -449,7 +461,10 @@ def _runs(mask: np.ndarray) -> list[tuple[int, int]]:
 def chunk_events(ch: Chunk) -> Events:
     net = ch.net
     lane_ids = [ln.id for ln in net.lanes]
-    is_internal = np.array([ln.is_intersection for ln in net.lanes] + [False])
+    # internal lanes (no lane change is read across them) and, of those, the ones that are a
+    # junction passage (not a pass-through node's)
+    is_internal = np.array([ln.id.startswith(":") for ln in net.lanes] + [False])
+    is_junction = np.array([ln.is_intersection for ln in net.lanes] + [False])
     V = len(ch.vehicles)
     lcs: list[list[tuple[int, str]]] = [[] for _ in range(V)]
     juns: list[list[tuple[int, int, str, str, int]]] = [[] for _ in range(V)]
@@ -472,8 +487,8 @@ def chunk_events(ch: Chunk) -> Events:
                 d = net.lane_num[lb] - net.lane_num[la]
                 if d != 0:
                     lcs[v].append((int(steps[c]), "left" if d > 0 else "right"))
-        # junction passages: runs of internal lanes
-        internal = np.where(ln >= 0, is_internal[np.maximum(ln, 0)], False)
+        # junction passages: runs of internal lanes of real junctions
+        internal = np.where(ln >= 0, is_junction[np.maximum(ln, 0)], False)
         for s0, s1 in _runs(internal):
             lid = lane_ids[ln[s0]]
             jid, d, link = net.internal[lid]
@@ -526,6 +541,9 @@ def chunk_events(ch: Chunk) -> Events:
                 for v_o in np.flatnonzero(seen.any(1)).tolist():
                     if v_o != v_t:
                         ylds[v_t].append((a + int(np.argmax(seen[v_o])), v_o))
+    # both rules can record one wait (a left turn entering with foes already on the foe
+    # lanes): each (step, foe) once
+    ylds = [sorted(set(y)) for y in ylds]
     return Events(lcs, juns, stops, ylds)
 
 
@@ -583,7 +601,9 @@ def classify(ch: Chunk, ev: Events, v: int, w0: int, cfg: SimConfig) -> str:
             return "junction"
     if any(t0 < s <= end for s, _ in ev.lane_changes[v]):
         return "lane_change"
-    if any(a <= end and b > t0 for a, b in ev.stops[v]):
+    # a stop that begins or ends in the future; standing still throughout (parked, or
+    # waiting at a red light the whole window) is trivial
+    if any(t0 < a <= end or t0 <= b < end for a, b in ev.stops[v]):
         return "stop"
     sp = ch.speed[v, t0: end + 1]
     if sp.max() - sp.min() > 3.0:
@@ -702,13 +722,26 @@ def simulate(cfg: SimConfig, progress: Callable[[int], None] | None = None,
     try:
         with ThreadPoolExecutor(max_workers=max(1, cfg.workers)) as pool:
             ahead = max(1, cfg.workers)
-            futures = {c: pool.submit(simulate_chunk, cfg, c, tmp) for c in range(ahead)}
+            per = max(1, cfg.windows_per_chunk)
+
+            def look_ahead(chunk: int, left: int) -> None:
+                # the chunks after ``chunk`` that ``left`` more scenes need at the least (a
+                # chunk gives at most windows_per_chunk): a chunk simulated for nothing
+                # cannot be stopped, and the pool waits for it
+                for c in range(chunk + 1, chunk + 1 + min(ahead, -(-left // per))):
+                    if c not in futures:
+                        futures[c] = pool.submit(simulate_chunk, cfg, c, tmp)
+
+            futures: dict = {}
+            look_ahead(-1, cfg.scenes)
             chunk = 0
             while done < cfg.scenes:
+                if chunk not in futures:
+                    futures[chunk] = pool.submit(simulate_chunk, cfg, chunk, tmp)
                 ch = futures.pop(chunk).result()
-                futures[chunk + ahead] = pool.submit(simulate_chunk, cfg, chunk + ahead, tmp)
                 rng = np.random.default_rng([cfg.seed, chunk, 7])
                 wins, counts = chunk_windows(ch, cfg, rng)
+                look_ahead(chunk, cfg.scenes - done - min(len(wins), cfg.scenes - done))
                 stats["chunks"].append({"chunk": chunk, "kind": ch.kind,
                                         "junction_type": ch.junction_type,
                                         "vehicles": len(ch.vehicles), "windows": len(wins)})
