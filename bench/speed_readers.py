@@ -67,7 +67,7 @@ def _links(src_files: list[Path], dst: Path, copies: int) -> None:
 
 def run(quick: bool) -> dict[str, float]:
     from nlcap.sources import get_reader
-    from nlcap.sources.womd import crc32c_numpy
+    from nlcap.sources.womd import crc32c_numpy, frame_record
 
     figures: dict[str, float] = {}
     tmp = Path(tempfile.mkdtemp(prefix="nlcap-bench-readers-"))
@@ -99,8 +99,16 @@ def run(quick: bool) -> dict[str, float]:
             d.mkdir()
             rec = womd.read_bytes()
             per_file = 10 if quick else 40
+            # copies of the one scenario, each with a scenario id of its own (same length, so
+            # only the payload's CRC changes): convert refuses an id met twice
+            payload = rec[12:-4]
+            sid = b"637f20cafde22ff8"
+            if payload.count(sid) != 1:
+                raise RuntimeError(f"{womd}: expected its scenario id once in the record")
             for k in range(4):
-                (d / f"part{k}.tfrecord").write_bytes(rec * per_file)
+                (d / f"part{k}.tfrecord").write_bytes(b"".join(
+                    frame_record(payload.replace(sid, f"{k * per_file + j:016x}".encode()))
+                    for j in range(per_file)))
             r = get_reader("womd")
             figures["womd_scenarios_per_s"], _ = _read_rate(r, d, 2)
             figures["womd_scenarios_per_s_1worker"], _ = _read_rate(r, d, 1)

@@ -492,8 +492,8 @@ def train(cfg: TrainConfig, resume: bool = False) -> dict[str, Any]:
     if cfg.val_data:
         vds = load_scenes(cfg.val_data)
         vi = vds.info()
-        if (vi["n_past"], vi["n_future"], vi["dt"]) != (info["n_past"], info["n_future"],
-                                                        info["dt"]):
+        if (vi["n_past"], vi["n_future"]) != (info["n_past"], info["n_future"]) \
+                or isinstance(vi["dt"], list) or abs(float(vi["dt"]) - float(info["dt"])) > 1e-6:
             raise ValueError(f"{cfg.val_data}: horizons {vi['n_past']} / {vi['n_future']} "
                              f"steps of {vi['dt']} s differ from {cfg.data}'s "
                              f"({info['n_past']} / {info['n_future']} of {info['dt']} s)")

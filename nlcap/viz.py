@@ -79,7 +79,7 @@ def draw_scene(ax, scene: Scene, samples: np.ndarray | None = None,
                         xytext=(3, 3), textcoords="offset points", zorder=5)
         if samples is not None and i < len(samples):
             for s in samples[i]:
-                if not np.isfinite(s).all() or not np.abs(s).any():
+                if not np.isfinite(s).all():
                     continue  # an agent without samples (not among the selected)
                 ax.plot(s[:, 0], s[:, 1], color=col, lw=0.7, alpha=0.7, zorder=2)
                 ax.scatter([s[-1, 0]], [s[-1, 1]], color=col, marker="x", s=10, lw=0.8,
@@ -133,7 +133,9 @@ def plot_samples(scene: Scene, pred, out: str | Path, agent: int = 0) -> Path:
     n = pred.trajectories.shape[1]
     has_att = pred.token_attention is not None and pred.sentences is not None
     sel = pred.agent_index
-    samples = np.zeros((scene.n_agents, n, scene.n_future, 2))
+    # NaN for agents outside the selection (no samples): zeros would be drawn, and sized
+    # into the view, at the world's origin
+    samples = np.full((scene.n_agents, n, scene.n_future, 2), np.nan)
     for k, a in enumerate(sel):
         samples[a] = pred.trajectories[k]
     if not has_att:

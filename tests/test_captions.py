@@ -535,3 +535,16 @@ def test_writer_leaves_out_a_turn_done_before_t0():
 
     assert "left" not in caps([0, 22, "left", "J"]).lower()
     assert "left" in caps([25, 40, "left", "J"]).lower()  # a turn ahead is SUMO's record
+    # a turn under way at t = 0 with most of it ahead is still narrated: 90 deg to the left
+    # over steps 15-35, of which about 70 deg lie after t = 0
+    yaw = np.clip((t - 15) / 20, 0, 1) * np.pi / 2
+    turning = np.cumsum(np.stack([np.cos(yaw), np.sin(yaw)], 1) * 0.8, axis=0)
+
+    def caps_of(traj, junction):
+        meta = {"sumo": {"net": {"kind": "grid", "junction_type": "priority"}, "agents": [
+            {"vehicle_id": "veh0", "vtype": "passenger", "lane_changes": [], "stops": [],
+             "junctions": [junction], "leader": [""] * 50, "yields": []}]}}
+        s = EX.make_scene("turn2", [traj], meta=meta)
+        return " ".join(r["caption"] for k in range(12) for r in caption_scene(s, seed=k)[0])
+
+    assert "left" in caps_of(turning, [15, 35, "left", "J"]).lower()

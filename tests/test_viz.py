@@ -41,3 +41,23 @@ def test_the_view_holds_every_sample(tmp_path):
     q = _pred(sc)
     q.sentences, q.token_attention = None, None
     assert plot_samples(sc, q, tmp_path / "t.png").stat().st_size > 5_000
+
+
+def test_agents_without_samples_do_not_widen_the_view(tmp_path, monkeypatch):
+    """plot_samples filled the agents outside the selection with zero samples: a scene far
+    from the origin got a view from (0, 0) to the scene, kilometres wide."""
+    import nlcap.viz as V
+
+    sc = make_scene(1, n_agents=3)
+    sc = sc.replace(positions=sc.positions + np.float32([5000.0, 3000.0]))
+    p = _pred(sc)
+    keep = [0, 1]  # as if the model had selected two of the three agents
+    p.agent_index, p.track_ids = keep, [sc.track_ids[k] for k in keep]
+    p.trajectories, p.sentences = p.trajectories[keep], p.sentences[:2]
+    p.token_attention, p.fixed = p.token_attention[keep], p.fixed[:2]
+    seen = {}
+    real = V._extent
+    monkeypatch.setattr(V, "_extent", lambda *a: seen.setdefault("r", real(*a)))
+    plot_samples(sc, p, tmp_path / "s.png")
+    (cx, cy), r = seen["r"]
+    assert r < 500 and abs(cx - 5000) < 500 and abs(cy - 3000) < 500

@@ -10,8 +10,8 @@ the first 20 are observed, the last 30 are the future. The AGENT track is the fo
 * A sequence whose median step is more than ``step_tolerance`` (default 0.1, i.e. 10 %;
   ``--step-tolerance``) off 0.1 s is bad input naming the measured step and span: its
   scene would say dt = 0.1 s while 50 steps span, say, 13 s, so speed words, horizons and
-  minADE at "3 s" would all be wrong (5 of the 20 public sample sequences of
-  argoverse-api step 0.12-0.28 s). ``--step-tolerance inf`` keeps them, at dt = 0.1 s.
+  minADE at "3 s" would all be wrong (6 of the 20 public sample sequences of
+  argoverse-api step 0.118-0.281 s). ``--step-tolerance inf`` keeps them, at dt = 0.1 s.
 * Every row needs a TRACK_ID, an OBJECT_TYPE and a CITY_NAME, and the city is one per file:
   an empty one, or a second city, is bad input naming the line.
 * Agent types: the CSVs give no class. AGENT and AV are vehicles (the forecasting focal

@@ -17,7 +17,8 @@ A scenario dict has ``id``, ``length``, ``metadata`` (``dataset``, ``sdc_id``,
 ``polyline``, and for lanes optionally ``entry_lanes``, ``exit_lanes``, ``left_neighbor``,
 ``right_neighbor``). The dataset's own heading is used; a track without one gets its
 heading from its positions (causal backward differences, as readers without headings do;
-``meta["heading_from_positions"]`` lists those tracks), never 0. ``metadata.scenario_token``
+``meta["heading_from_positions"]`` lists those tracks) instead of 0 (a track that never
+moves still gets 0). ``metadata.scenario_token``
 must be a string or an integer (bytes are decoded). Its velocity is checked (shape,
 finite where valid) but not used: the converters store a forward difference (in the
 nuScenes pickles ``velocity[t] == (position[t + 1] - position[t]) / dt`` exactly), which
