@@ -156,8 +156,18 @@ def cmd_evaluate(a: argparse.Namespace) -> int:
 
 
 def _pretty(res: dict) -> str:
-    return "\n".join(f"{k:24s} {v:.4f}" if isinstance(v, float) else f"{k:24s} {v}"
-                     for k, v in res.items() if k != "per_token_minFDE@3s")
+    """One line per figure; the per-token breakdowns (dicts of dicts) are left to --json."""
+    lines, left = [], []
+    for k, v in res.items():
+        if isinstance(v, dict) and any(isinstance(x, dict) for x in v.values()):
+            left.append(k)
+        elif isinstance(v, float):
+            lines.append(f"{k:24s} {v:.4f}")
+        else:
+            lines.append(f"{k:24s} {v}")
+    if left:
+        lines.append(f"(with --json also: {', '.join(left)})")
+    return "\n".join(lines)
 
 
 #: relative training cost of the table's rows (order of submission with --jobs)
