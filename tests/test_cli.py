@@ -76,3 +76,12 @@ def test_demo_refuses_a_split_without_test_scenes(sim_dataset):
 
     with pytest.raises(CommandError, match=r"2 simulation chunk\(s\).*train 30 / val 30 / test 0"):
         _demo_needs_train_and_test(load_scenes(sim_dataset), 60, 3)
+
+
+def test_pretty_evaluate_output_leaves_the_breakdowns_to_json():
+    from nlcap.run_cli import _pretty
+
+    out = _pretty({"minFDE@3s": 2.5, "horizon_steps": {"1s": 9, "3s": 29}, "agents": 3,
+                   "per_token_minFDE@3s": {"Stop": {"mean": 1.0, "count": 2}}})
+    assert "minFDE@3s                2.5000" in out and "{'1s': 9, '3s': 29}" in out
+    assert "Stop" not in out and out.endswith("(with --json also: per_token_minFDE@3s)")
