@@ -9,9 +9,9 @@ equally likely draws of the joint future, so 1 / N each; per scene and track the
 the dataset's own frame).
 
 ``fmt="nlcap"`` (the default) adds ``sample`` (the draw's index: the same index across a
-scene's agents is one joint future), ``focal`` (the scene's focal agent), ``sentence`` (the
-description the draw decoded from, words joined by spaces; null for plain decoders) and
-``fixed`` (the description was given, not sampled: never, here). ``fmt="av2"`` keeps the
+scene's agents is one joint future), ``focal`` (the scene's focal agent) and ``sentence``
+(the description the draw decoded from, words joined by spaces; null for plain
+decoders). ``fmt="av2"`` keeps the
 five challenge columns only and refuses a model that does not predict the challenge's 60
 steps at 0.1 s.
 
@@ -42,7 +42,7 @@ def _schema(fmt: str):
               pa.field("predicted_trajectory_y", pa.list_(pa.float64()))]
     if fmt == "nlcap":
         fields += [pa.field("sample", pa.int32()), pa.field("focal", pa.bool_()),
-                   pa.field("sentence", pa.string()), pa.field("fixed", pa.bool_())]
+                   pa.field("sentence", pa.string())]
     return pa.schema(fields)
 
 
@@ -51,7 +51,7 @@ def _table(preds, scenes, fmt: str):
     import pyarrow as pa
 
     schema = _schema(fmt)
-    sid, tid, traj, prob, sample, focal, sent, fixed = [], [], [], [], [], [], [], []
+    sid, tid, traj, prob, sample, focal, sent = [], [], [], [], [], [], []
     for p, s in zip(preds, scenes):
         na, n = p.trajectories.shape[:2]
         if na == 0:
@@ -62,7 +62,6 @@ def _table(preds, scenes, fmt: str):
         prob.append(np.full(na * n, 1.0 / n))
         sample.append(np.tile(np.arange(n, dtype=np.int32), na))
         focal.append(np.repeat(np.asarray(p.agent_index) == int(s.focal), n))
-        fixed.append(np.repeat(np.asarray(p.fixed, bool), n))
         sent += ([None] * (na * n) if p.sentences is None else
                  [" ".join(w) for words in p.sentences for w in words])
     if not traj:
@@ -76,7 +75,7 @@ def _table(preds, scenes, fmt: str):
             "predicted_trajectory_y": pa.ListArray.from_arrays(off, pa.array(xy[..., 1].ravel()))}
     if fmt == "nlcap":
         cols.update(sample=pa.array(np.concatenate(sample)), focal=pa.array(np.concatenate(focal)),
-                    sentence=pa.array(sent, pa.string()), fixed=pa.array(np.concatenate(fixed)))
+                    sentence=pa.array(sent, pa.string()))
     return pa.table(cols, schema=schema)
 
 

@@ -93,7 +93,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                        description="Predict every scene of a split and write one row per "
                        "(scene, agent, sample) in the dataset's world frame: the Argoverse 2 "
                        "challenge's columns (scenario_id, track_id, probability, "
-                       "predicted_trajectory_x/y), plus sample, focal, sentence, fixed "
+                       "predicted_trajectory_x/y), plus sample, focal, sentence "
                        "(--format nlcap). See nlcap/export.py.")
     p.add_argument("run", help="run folder (or checkpoint folder)")
     p.add_argument("--data", required=True)
