@@ -27,7 +27,7 @@ def _extent(scene: Scene, samples: np.ndarray | None, margin: float, least: floa
     pts = [scene.positions[scene.valid]]
     if samples is not None:
         pts.append(np.asarray(samples, np.float64).reshape(-1, 2))
-    p = np.concatenate(pts) if pts else np.zeros((1, 2))
+    p = np.concatenate(pts)
     p = p[np.isfinite(p).all(1)]
     if not len(p):
         t0 = scene.n_past - 1
@@ -41,7 +41,7 @@ def draw_scene(ax, scene: Scene, samples: np.ndarray | None = None,
                legend: bool = False) -> None:
     """Draw one scene in world coordinates on a matplotlib axis: lanes (junction lanes in
     sand), each agent's past (solid), ground-truth future (dashed), position at t = 0 (dot,
-    labelled ``slot-or-index: track id``).
+    labelled ``index + 1: track id``, "(focal)" for the focal agent).
 
     ``samples``: optional predicted trajectories ``[A, N, Tf, 2]`` (world frame) drawn thin,
     each ending in a small cross. ``radius``: half-width of the view around the focal agent;
