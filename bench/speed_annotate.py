@@ -22,6 +22,15 @@ run long enough). Figures, in trajectories (agents) per second:
                                         the Arrow dataset and label them, one process
 ``annotate_dataset_trajectories_per_s_workers``  the same with ``workers`` forked processes
                                         that each read and label batches of rows
+``annotate_real_<source>_trajectories_per_s``  (where ``../shared/data/real`` is present) the
+                                        same labelling on real scenes with their maps: the
+                                        samples of Argoverse 2 (1 scenario, 58 tracks, 71
+                                        lanes), WOMD (1, 83 tracks, 198 lanes) and ScenarioNet
+                                        (4 nuScenes scenes, 376 tracks, 320-460 lanes), each
+                                        repeated to at least 160 scenes; one process /
+                                        ``_workers``. Few real scenes, repeated: read them as
+                                        the cost of these map and scene sizes, not as a
+                                        dataset's figure
 ``annotate_load_avg_1min``              the machine's 1-minute load average when the timing
                                         ended (on a shared machine: how far to trust wall clock)
 """
@@ -56,6 +65,34 @@ def _cpu_all() -> float:
     return a.ru_utime + a.ru_stime + b.ru_utime + b.ru_stime
 
 
+REAL = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "real"
+
+
+def real_figures(quick: bool, workers: int) -> dict[str, float]:
+    """Labelling speed on the real samples with maps (none where the folder is absent)."""
+    from nlcap.annotation import synthetic as syn
+    from nlcap.sources import get_reader
+
+    out: dict[str, float] = {}
+    if not REAL.is_dir():
+        return out
+    cfg = syn.SyntheticConfig()
+    for source in ("argoverse2", "womd", "scenarionet"):
+        if not (REAL / source).is_dir():
+            continue
+        scenes = list(get_reader(source).scenes(REAL / source))
+        batch = scenes * -(-160 // len(scenes))
+        agents = sum(s.n_agents for s in batch)
+        syn.describe(scenes, cfg)  # warm up
+        reps = 2 if quick else 3
+        t1 = _best(lambda: syn.describe(batch, cfg), reps)
+        tw = _best(lambda: syn.describe(batch, cfg, workers=workers), reps) \
+            if workers > 1 else t1
+        out[f"annotate_real_{source}_trajectories_per_s"] = round(agents / t1, 1)
+        out[f"annotate_real_{source}_trajectories_per_s_workers"] = round(agents / tw, 1)
+    return out
+
+
 def run(quick: bool) -> dict[str, float]:
     from nlcap.annotation import synthetic as syn
     from nlcap.data import load_scenes, write_scenes
@@ -84,7 +121,9 @@ def run(quick: bool) -> dict[str, float]:
         tdn = sum(s.n_agents for s in scenes)
         td1 = _best(lambda: syn.annotate_dataset(ds, cfg, batch=512), 2)
         tdw = _best(lambda: syn.annotate_dataset(ds, cfg, workers=workers, batch=512), 2)
+    real = real_figures(quick, workers)
     return {
+        **real,
         "annotate_trajectories_per_s": round(agents / tw, 1),
         "annotate_trajectories_per_s_1core": round(agents / t1, 1),
         "annotate_trajectories_per_cpu_s": round(agents / c1, 1),

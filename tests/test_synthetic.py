@@ -858,3 +858,34 @@ def test_window_stats_equal_the_plain_gathers():
                 got = syn._wmean_std(x, ok, w, edge)
                 for g, ref in zip(got, want + [okw]):
                     assert g.dtype == ref.dtype and np.array_equal(g, ref), (t, w, edge)
+
+
+def test_candidate_segments_equal_the_all_pairs_box_test():
+    """The lane-first search returns exactly the (agent, segment) pairs, in the same order,
+    that crossing every agent with every segment of its scene and testing boxes gives."""
+    rng = np.random.default_rng(5)
+    n_scenes = 4
+    npts = rng.integers(0, 7, 30)  # some lanes without points or with one point
+    npts[:3] = (0, 1, 5)
+    lane_scene = np.sort(rng.integers(0, n_scenes, len(npts)))
+    pts = rng.uniform(-50, 50, (int(npts.sum()), 2)).astype(np.float32)
+    last = np.cumsum(npts) - 1
+    is_seg = np.ones(len(pts), bool)
+    is_seg[last[npts > 0]] = False
+    si = np.nonzero(is_seg)[0]
+    sa, sb = pts[si], pts[si + 1]
+    seg_scene = lane_scene[np.repeat(np.arange(len(npts)), npts)[si]]
+    sbox = (np.minimum(sa[:, 0], sb[:, 0]), np.maximum(sa[:, 0], sb[:, 0]),
+            np.minimum(sa[:, 1], sb[:, 1]), np.maximum(sa[:, 1], sb[:, 1]))
+    agent_scene = rng.integers(0, n_scenes, 25)
+    c = rng.uniform(-50, 50, (25, 2))
+    half = rng.uniform(0, 20, (25, 2))
+    abox = (c[:, 0] - half[:, 0], c[:, 0] + half[:, 0], c[:, 1] - half[:, 1], c[:, 1] + half[:, 1])
+    li, ri = syn._cross_groups(agent_scene, seg_scene, n_scenes)
+    ok = ((sbox[1][ri] >= abox[0][li]) & (sbox[0][ri] <= abox[1][li])
+          & (sbox[3][ri] >= abox[2][li]) & (sbox[2][ri] <= abox[3][li]))
+    want_l, want_r = li[ok], ri[ok]
+    got_l, got_r = syn._candidate_segments(agent_scene, abox, lane_scene, npts, pts, sbox,
+                                           n_scenes)
+    assert len(want_l) > 20  # the boxes do meet
+    assert np.array_equal(got_l, want_l) and np.array_equal(got_r, want_r)

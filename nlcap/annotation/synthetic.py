@@ -657,6 +657,45 @@ def _cross_groups(gl: np.ndarray, gr: np.ndarray, n_groups: int):
     return left, right
 
 
+def _candidate_segments(agent_scene: np.ndarray, abox, lane_scene: np.ndarray,
+                        npts: np.ndarray, pts: np.ndarray, sbox, n_scenes: int):
+    """(agent, segment) pairs of one scene whose boxes overlap, sorted by agent, then
+    segment: exactly the pairs of ``_cross_groups(agent_scene, segment_scene)`` that pass
+    the box test, found through the lanes' boxes first. A segment's box lies inside its
+    lane's, so only the segments of lanes whose box meets the agent's are tested: on maps
+    of long, densely sampled lanes (WOMD, nuScenes) most of a scene's segments are never
+    paired with most of its agents.
+
+    ``abox``: the agents' (x0, x1, y0, y1); ``npts [L]`` points per lane, ``pts`` the lanes'
+    points in order; ``sbox``: the segments' boxes (segments in point order, ``npts - 1``
+    per lane)."""
+    bx0, bx1, by0, by1 = abox
+    sx0, sx1, sy0, sy1 = sbox
+    nseg = np.maximum(npts - 1, 0)
+    seg_off = np.cumsum(nseg) - nseg
+    has = np.nonzero(npts > 0)[0]
+    if len(has) == 0 or len(agent_scene) == 0:
+        e = np.zeros(0, np.int64)
+        return e, e
+    start = (np.cumsum(npts) - npts)[has]
+    lx0 = np.full(len(npts), np.inf, np.float32)
+    lx1, ly0, ly1 = -lx0.copy(), lx0.copy(), -lx0.copy()
+    lx0[has] = np.minimum.reduceat(pts[:, 0], start)
+    lx1[has] = np.maximum.reduceat(pts[:, 0], start)
+    ly0[has] = np.minimum.reduceat(pts[:, 1], start)
+    ly1[has] = np.maximum.reduceat(pts[:, 1], start)
+    lanes = np.nonzero(nseg > 0)[0]
+    la, lr = _cross_groups(agent_scene, lane_scene[lanes], n_scenes)
+    lr = lanes[lr]
+    ok = (lx1[lr] >= bx0[la]) & (lx0[lr] <= bx1[la]) & (ly1[lr] >= by0[la]) & (ly0[lr] <= by1[la])
+    la, lr = la[ok], lr[ok]
+    cnt = nseg[lr]
+    li = np.repeat(la, cnt)
+    ri = np.repeat(seg_off[lr] - (np.cumsum(cnt) - cnt), cnt) + np.arange(int(cnt.sum()))
+    ok = (sx1[ri] >= bx0[li]) & (sx0[ri] <= bx1[li]) & (sy1[ri] >= by0[li]) & (sy0[ri] <= by1[li])
+    return li[ok], ri[ok]
+
+
 def _mix64(x: np.ndarray) -> np.ndarray:
     """splitmix64 finaliser (uint64, wrapping)."""
     x = np.array(x, dtype=np.uint64, ndmin=1)
@@ -1074,9 +1113,8 @@ def _lanes(ch: _Chunk, cfg: SyntheticConfig, elig: np.ndarray, heading: np.ndarr
     by0, by1 = np.nanmin(py, 1) - m, np.nanmax(py, 1) + m
     sx0, sx1 = np.minimum(sa[:, 0], sb[:, 0]), np.maximum(sa[:, 0], sb[:, 0])
     sy0, sy1 = np.minimum(sa[:, 1], sb[:, 1]), np.maximum(sa[:, 1], sb[:, 1])
-    li, ri = _cross_groups(ch.scene_of[ag], seg_scene, len(scenes))
-    ok = (sx1[ri] >= bx0[li]) & (sx0[ri] <= bx1[li]) & (sy1[ri] >= by0[li]) & (sy0[ri] <= by1[li])
-    li, ri = li[ok], ri[ok]
+    li, ri = _candidate_segments(ch.scene_of[ag], (bx0, bx1, by0, by1), lane_scene, npts,
+                                 pts, (sx0, sx1, sy0, sy1), len(scenes))
     if len(li) == 0:
         return {"label": np.zeros((len(ch.scene_of), T - t0), np.int8), "row": None}
     # each agent's candidate segments (sorted by agent, then segment): _start_lanes' searches
