@@ -53,8 +53,12 @@ def constant_velocity(batch) -> np.ndarray:
 @torch.no_grad()
 def evaluate(ds: SceneDataset, model=None, *, split: str = "test", seed: int = 0,
              n_samples: int = 6, captions: str | None = None, max_scenes: int | None = None,
-             entropy_mode: str = "kde", noise_scale: float = 1.0) -> dict[str, Any]:
+             entropy_mode: str = "kde", noise_scale: float = 1.0,
+             miss_threshold: float = M.MISS_THRESHOLD_M) -> dict[str, Any]:
     """Metrics of ``model`` (None: constant velocity) on ``split`` of ``ds``.
+
+    ``MR@1s`` / ``MR@3s``: the share of agents whose best endpoint is more than
+    ``miss_threshold`` metres off (Argoverse's miss rate; 2 m by default).
 
     ``noise_scale`` multiplies the model's latent noise in every pass (see
     :meth:`NlcapModel.forward`); 1 evaluates the model as trained.
@@ -66,6 +70,7 @@ def evaluate(ds: SceneDataset, model=None, *, split: str = "test", seed: int = 0
         idx = idx[:max_scenes]
     if not idx:
         raise ValueError(f"{ds.path}: no scenes in split {split!r}")
+    M.miss_rate(np.zeros(0), miss_threshold)  # refuse a bad threshold before any work
     if model is None and noise_scale != 1.0:
         raise ValueError("constant velocity has no latent noise to scale")
     info = ds.info()
@@ -216,6 +221,8 @@ def evaluate(ds: SceneDataset, model=None, *, split: str = "test", seed: int = 0
         for c, name in (("i", ""), ("a", "_argoverse")):
             res[f"minADE@{tag}s{name}"] = M.nanmean_count(cat[f"ade{tag}{c}"])[0]
             res[f"minFDE@{tag}s{name}"] = M.nanmean_count(cat[f"fde{tag}{c}"])[0]
+        res[f"MR@{tag}s"] = M.miss_rate(cat[f"fde{tag}i"], miss_threshold)[0]
+    res["miss_threshold_m"] = float(miss_threshold)
     if cat["ent"].size:
         res["entropy"] = M.nanmean_count(cat["ent"])[0]
         res["entropy_mode"] = entropy_mode
@@ -286,7 +293,7 @@ def evaluate_run(run: str, ds: SceneDataset, **kw: Any) -> dict[str, Any]:
 
 
 def format_table(rows: Sequence[dict[str, Any]]) -> str:
-    cols = ["model", "minADE@1s", "minFDE@1s", "minADE@3s", "minFDE@3s", "entropy",
+    cols = ["model", "minADE@1s", "minFDE@1s", "minADE@3s", "minFDE@3s", "MR@3s", "entropy",
             "info_gain_bits", "token_recall", "token_recall@6"]
     lines = [" | ".join(f"{c:>14s}" for c in cols)]
     for r in rows:

@@ -12,6 +12,13 @@ Displacement (per agent, best of N samples)
     valid steps up to and including ``horizon`` (a step index into the future: 9 for 1 s and
     29 for 3 s at 10 Hz); FDE is at ``horizon`` and agents not valid there are excluded.
 
+Miss rate (Argoverse 1 and 2's MR)
+    ``miss_rate(fde, threshold)``: the share of agents whose best-of-N final displacement at
+    the horizon is more than ``threshold`` metres (2 m, as argoverse-api and av2-api; an
+    endpoint exactly 2 m off is not a miss). FDE is the minimum over the samples in both
+    conventions, so the rate is one figure. WOMD's miss rate is another definition (lateral
+    and longitudinal thresholds scaled by speed) and is not this one.
+
 Token recall
     Micro-averaged: matched ground-truth tokens / all ground-truth tokens over the agents that
     have a reference (specials excluded). ``mode="multiset"`` (default) counts repeated
@@ -100,6 +107,22 @@ def min_ade_fde(pred: np.ndarray, gt: np.ndarray, valid: np.ndarray, horizon: in
         fde = np.take_along_axis(fde_s, k[..., None], -1)[..., 0]
         ade = np.take_along_axis(ade_s, k[..., None], -1)[..., 0]
     return np.where(ok, ade, np.nan), np.where(ok, fde, np.nan)
+
+
+#: Argoverse's miss threshold (metres): a prediction misses when its best endpoint is farther
+MISS_THRESHOLD_M = 2.0
+
+
+def miss_rate(fde: np.ndarray, threshold: float = MISS_THRESHOLD_M) -> tuple[float, int]:
+    """The share of agents with best-of-N ``fde [...]`` (from :func:`min_ade_fde`) above
+    ``threshold`` metres, and how many agents it is over (NaN, agents not valid at the
+    horizon, are left out; NaN when none is left)."""
+    if not (np.isfinite(threshold) and threshold > 0):
+        raise ValueError(f"miss threshold must be a positive number of metres, got {threshold}")
+    x = np.asarray(fde, np.float64)
+    m = np.isfinite(x)
+    n = int(m.sum())
+    return (float((x[m] > threshold).mean()) if n else float("nan")), n
 
 
 def nanmean_count(x: np.ndarray) -> tuple[float, int]:

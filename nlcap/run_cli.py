@@ -55,6 +55,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--noise-scale", type=float, default=1.0,
                    help="multiply the latent noise (1: the model as trained; 0: its mean); "
                         "see bench/entropy_frontier.py")
+    p.add_argument("--miss-threshold", type=float, default=2.0, metavar="M",
+                   help="MR@1s / MR@3s: agents whose best endpoint is more than M metres off "
+                        "(Argoverse's miss rate: 2)")
     p.add_argument("--max-scenes", type=int)
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_evaluate)
@@ -146,7 +149,7 @@ def cmd_evaluate(a: argparse.Namespace) -> int:
     ds = open_dataset(a.data)
     kw = dict(split=a.split, seed=a.seed, n_samples=a.n_samples, captions=a.captions,
               max_scenes=a.max_scenes, entropy_mode=a.entropy_mode,
-              noise_scale=a.noise_scale)
+              noise_scale=a.noise_scale, miss_threshold=a.miss_threshold)
     try:
         res = evaluate(ds, None, **kw) if a.run == "cv" else evaluate_run(a.run, ds, **kw)
     except (ValueError, FileNotFoundError) as e:

@@ -201,3 +201,22 @@ def test_json_output_is_strict():
                       "c": {"d": np.float64("nan"), "e": np.int64(3)}, "f": "NaN"})
     assert json.loads(out, parse_constant=lambda c: pytest.fail(f"bare {c} in {out}")) == {
         "a": None, "b": [1.5, None, 2.0], "c": {"d": None, "e": 3}, "f": "NaN"}
+
+
+def test_miss_rate_is_argoverses_strictly_above_two_metres():
+    fde = np.array([0.5, 2.0, 2.0001, 7.0, np.nan])
+    rate, n = M.miss_rate(fde)
+    assert n == 4 and rate == 0.5  # 2.0 exactly is a hit, NaN is left out
+    assert M.miss_rate(fde, 0.1) == (1.0, 4)
+    assert M.miss_rate(np.array([np.nan]))[1] == 0 and np.isnan(M.miss_rate(np.array([np.nan]))[0])
+    # from min_ade_fde: the best of two samples decides (one endpoint 1 m off, one 5 m off)
+    gt = np.zeros((1, 3, 2))
+    pred = np.zeros((1, 2, 3, 2))
+    pred[0, 0, -1] = (5.0, 0.0)
+    pred[0, 1, -1] = (0.0, 1.0)
+    _, f = M.min_ade_fde(pred, gt, np.ones((1, 3), bool), 2)
+    assert M.miss_rate(f) == (0.0, 1)
+    assert M.miss_rate(f, 0.5) == (1.0, 1)
+    for bad in (0.0, -1.0, float("nan"), float("inf")):
+        with pytest.raises(ValueError, match="miss threshold"):
+            M.miss_rate(fde, bad)

@@ -253,6 +253,13 @@ def test_cv_evaluation_and_horizons(tiny):
     res = evaluate(ds, None, split="all")
     assert res["model"] == "constant_velocity" and res["n_samples"] == 1
     assert res["minFDE@3s"] >= res["minFDE@1s"]
+    assert res["miss_threshold_m"] == 2.0
+    # the miss rate falls as the threshold grows, and nothing misses by a kilometre
+    rates = [evaluate(ds, None, split="all", miss_threshold=m)["MR@3s"] for m in (0.01, 2.0, 1e3)]
+    assert rates[0] > 0.5 and rates[0] >= rates[1] >= rates[2] == 0.0
+    assert res["MR@3s"] == rates[1]
+    with pytest.raises(ValueError, match="miss threshold"):
+        evaluate(ds, None, split="all", miss_threshold=0.0)
     assert horizons(0.4, 12) == {"1s": 1, "3s": 7}  # 3 s rounds to the 8th step at 2.5 Hz
 
 
