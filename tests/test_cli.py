@@ -85,3 +85,17 @@ def test_pretty_evaluate_output_leaves_the_breakdowns_to_json():
                    "per_token_minFDE@3s": {"Stop": {"mean": 1.0, "count": 2}}})
     assert "minFDE@3s                2.5000" in out and "{'1s': 9, '3s': 29}" in out
     assert "Stop" not in out and out.endswith("(with --json also: per_token_minFDE@3s)")
+
+
+@pytest.mark.parametrize("bad", ["0", "-1", "nan", "inf", "two"])
+def test_evaluate_refuses_a_bad_miss_threshold_before_any_work(sim_dataset, bad, capsys):
+    with pytest.raises(SystemExit) as e:  # argparse: before the dataset or a model is read
+        main(["evaluate", "cv", "--data", str(sim_dataset), "--miss-threshold", bad])
+    assert e.value.code == 2 and "--miss-threshold" in capsys.readouterr().err
+
+
+def test_evaluate_reports_the_miss_rate(sim_dataset, capsys):
+    assert main(["evaluate", "cv", "--data", str(sim_dataset), "--split", "all", "--json",
+                 "--miss-threshold", "0.5"]) == 0
+    res = json.loads(capsys.readouterr().out)
+    assert res["miss_threshold_m"] == 0.5 and 0.0 <= res["MR@1s"] <= res["MR@3s"] <= 1.0

@@ -667,8 +667,8 @@ def _candidate_segments(agent_scene: np.ndarray, abox, lane_scene: np.ndarray,
     paired with most of its agents.
 
     ``abox``: the agents' (x0, x1, y0, y1); ``npts [L]`` points per lane, ``pts`` the lanes'
-    points in order; ``sbox``: the segments' boxes (segments in point order, ``npts - 1``
-    per lane)."""
+    points in order (finite: ``Lane`` refuses others), of the dtype the segments' boxes
+    ``sbox`` were taken from (segments in point order, ``npts - 1`` per lane)."""
     bx0, bx1, by0, by1 = abox
     sx0, sx1, sy0, sy1 = sbox
     nseg = np.maximum(npts - 1, 0)
@@ -678,7 +678,7 @@ def _candidate_segments(agent_scene: np.ndarray, abox, lane_scene: np.ndarray,
         e = np.zeros(0, np.int64)
         return e, e
     start = (np.cumsum(npts) - npts)[has]
-    lx0 = np.full(len(npts), np.inf, np.float32)
+    lx0 = np.full(len(npts), np.inf, pts.dtype)
     lx1, ly0, ly1 = -lx0.copy(), lx0.copy(), -lx0.copy()
     lx0[has] = np.minimum.reduceat(pts[:, 0], start)
     lx1[has] = np.maximum.reduceat(pts[:, 0], start)
