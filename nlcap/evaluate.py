@@ -70,7 +70,7 @@ def evaluate(ds: SceneDataset, model=None, *, split: str = "test", seed: int = 0
         idx = idx[:max_scenes]
     if not idx:
         raise ValueError(f"{ds.path}: no scenes in split {split!r}")
-    M.miss_rate(np.zeros(0), miss_threshold)  # refuse a bad threshold before any work
+    M.check_miss_threshold(miss_threshold)  # before any work
     if model is None and noise_scale != 1.0:
         raise ValueError("constant velocity has no latent noise to scale")
     info = ds.info()

@@ -113,12 +113,17 @@ def min_ade_fde(pred: np.ndarray, gt: np.ndarray, valid: np.ndarray, horizon: in
 MISS_THRESHOLD_M = 2.0
 
 
+def check_miss_threshold(threshold: float) -> None:
+    """ValueError unless ``threshold`` is a positive, finite number of metres."""
+    if not (np.isfinite(threshold) and threshold > 0):
+        raise ValueError(f"miss threshold must be a positive number of metres, got {threshold}")
+
+
 def miss_rate(fde: np.ndarray, threshold: float = MISS_THRESHOLD_M) -> tuple[float, int]:
     """The share of agents with best-of-N ``fde [...]`` (from :func:`min_ade_fde`) above
     ``threshold`` metres, and how many agents it is over (NaN, agents not valid at the
     horizon, are left out; NaN when none is left)."""
-    if not (np.isfinite(threshold) and threshold > 0):
-        raise ValueError(f"miss threshold must be a positive number of metres, got {threshold}")
+    check_miss_threshold(threshold)
     x = np.asarray(fde, np.float64)
     m = np.isfinite(x)
     n = int(m.sum())

@@ -57,7 +57,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--noise-scale", type=float, default=1.0,
                    help="multiply the latent noise (1: the model as trained; 0: its mean); "
                         "see bench/entropy_frontier.py")
-    p.add_argument("--miss-threshold", type=positive_float, default=MISS_THRESHOLD_M, metavar="M",
+    p.add_argument("--miss-threshold", type=positive_float, default=MISS_THRESHOLD_M,
+                   metavar="M",
                    help="MR@1s / MR@3s: agents whose best endpoint is more than M metres off "
                         "(Argoverse's miss rate: 2)")
     p.add_argument("--max-scenes", type=int)

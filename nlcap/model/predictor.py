@@ -59,8 +59,9 @@ class NlcapConfig(PretrainedConfig):
     words could pick (0 in the paper, where the decoder never reads an empty description, so
     information gain compares against an input it never saw).
 
-    Where nlcap departs from the paper (README): the sentence generator's LSTM is 32 wide for the synthetic
-    vocabulary (the paper: 4) and reads the agent's current displacement beside ``h0``.
+    Where nlcap departs from the paper (README): the sentence generator's LSTM is 32 wide
+    for the synthetic vocabulary (the paper: 4) and reads the agent's current displacement
+    beside ``h0``.
 
     Choices the paper leaves open (ours): decoder hidden 32, noise 8 per agent and sample;
     each agent sees its ``lanes_per_agent`` nearest lanes (VectorNet subgraph in its own
@@ -216,7 +217,8 @@ class NlcapConfig(PretrainedConfig):
         named variant; token embedding and token encoder 4 wide for synthetic, 16 for a
         natural vocabulary (the paper's sizes); the sentence generator's LSTM 32 for synthetic
         (the paper: 4, which on the embedded default learns only the marginal distribution of
-        words, whatever the agent; README "Where nlcap departs from the paper"), 16 for natural."""
+        words, whatever the agent; README, "Where nlcap departs from the paper"), 16 for
+        natural."""
         if variant not in VARIANTS:
             raise ValueError(f"unknown variant {variant!r}; choose from {sorted(VARIANTS)}")
         kind = getattr(vocab, "kind", "base")

@@ -10,7 +10,8 @@ sampling). Two settings:
 - ``feedback=False``: the paper's official code. The same input feeds each of the M steps
   and sampled tokens are not fed back. With the paper's hidden size of 4 this generator has
   to count slots in four numbers; on the embedded default it does not learn where
-  ``<eos>`` goes and its most likely sentence repeats one word (README, "Where nlcap departs from the paper").
+  ``<eos>`` goes and its most likely sentence repeats one word (README, "Where nlcap departs
+  from the paper").
 
 Sampling uses Gumbel-softmax with the straight-through estimator: the forward value is
 the hard one-hot of ``argmax(logits + g)``, the gradient that of
