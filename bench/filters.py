@@ -1,6 +1,7 @@
 """The synthetic-language filters measured against SUMO's own record of each maneuver.
 
     python bench/filters.py [--quick] [--json] [--scenes N] [--seed S] [--data DIR]
+                            [--config JSON]
 
 Simulates windows with :mod:`nlcap.sources.sumo` (or reads a simulated dataset with
 ``--data``), runs the filters of :mod:`nlcap.annotation.synthetic` and compares, per agent
@@ -461,7 +462,8 @@ def load_or_simulate(args):
     if args.data:
         from nlcap.data import load_scenes
 
-        return list(load_scenes(args.data))
+        ds = load_scenes(args.data)
+        return list(ds.scenes(range(min(args.scenes or len(ds), len(ds)))))
     from nlcap.sources.sumo import SimConfig, simulate
 
     n = args.scenes or (600 if args.quick else 3000)
@@ -472,15 +474,18 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="600 scenes (under 2 minutes)")
     ap.add_argument("--json", action="store_true", help="print one JSON object")
-    ap.add_argument("--scenes", type=int, default=0, help="scenes to simulate (default 3000)")
+    ap.add_argument("--scenes", type=int, default=0,
+                    help="scenes to simulate (default 3000), or with --data the first N read")
     ap.add_argument("--seed", type=int, default=7, help="simulation seed (default 7)")
     ap.add_argument("--data", default="", help="read a simulated dataset instead")
     ap.add_argument("--examples", type=int, default=0, help="print N failing cases per token")
+    ap.add_argument("--config", default="{}",
+                    help='labeller settings to change, as JSON (e.g. \'{"yield_other_moving": false}\')')
     a = ap.parse_args(argv)
     t = time.perf_counter()
     scenes = load_or_simulate(a)
     t_sim = time.perf_counter() - t
-    cfg = syn.SyntheticConfig()
+    cfg = syn.SyntheticConfig.from_dict(json.loads(a.config))
     t = time.perf_counter()
     ann = syn.annotate(scenes, cfg, seed=0, return_segments=True)
     t_lab = time.perf_counter() - t

@@ -62,3 +62,19 @@ def test_split_leak_counts_the_old_rule_and_none_by_chunk(sim_dataset, capsys):
     for r in out.values():
         assert r["train"] + r["val"] + r["test"] == 60
         assert r["leaked_focal"] <= r["leaked"] <= r["test"]
+
+
+def test_filters_reads_the_first_scenes_of_a_dataset_with_settings(sim_dataset, capsys):
+    """``bench/filters.py --data DIR --scenes N`` scores the first N scenes; ``--config``
+    changes labeller settings, and a wrong one is refused by name."""
+    mod = load_bench("filters")
+    outs = []
+    for cfg in ("{}", '{"use_lanes": false}'):
+        assert mod.main(["--data", str(sim_dataset), "--scenes", "25", "--json",
+                         "--config", cfg]) == 0
+        outs.append(json.loads(capsys.readouterr().out))
+    assert outs[0]["info"]["scenes"] == outs[1]["info"]["scenes"] == 25
+    assert outs[0]["info"]["agents_without_map"] == 0
+    assert outs[1]["info"]["agents_without_map"] == outs[1]["info"]["agents_evaluated"] > 0
+    with pytest.raises(ValueError, match="use_lanes must be true or false"):
+        mod.main(["--data", str(sim_dataset), "--json", "--config", '{"use_lanes": "no"}'])

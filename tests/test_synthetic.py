@@ -70,6 +70,17 @@ def test_config_units_and_validation():
     with pytest.raises(ValueError, match="unknown settings"):
         SyntheticConfig.from_dict({"nope": 1})
     assert SyntheticConfig.from_dict(cfg.to_dict()) == cfg
+    # a setting of the wrong type, as a hand-written JSON file may give it, is refused by
+    # name ("false" would otherwise be true, "5" no number)
+    for bad, msg in (({"use_lanes": "false"}, "use_lanes must be true or false"),
+                     ({"yield_other_moving": 0}, "yield_other_moving must be true or false"),
+                     ({"yield_buffer": "0.5"}, "yield_buffer must be a number"),
+                     ({"yield_buffer": True}, "yield_buffer must be a number"),
+                     ({"max_tokens": 8.0}, "max_tokens must be an integer"),
+                     ({"chain": 1}, "chain must be a string")):
+        with pytest.raises(ValueError, match=msg):
+            SyntheticConfig.from_dict(bad)
+    assert SyntheticConfig(yield_buffer=1).yield_buffer == 1  # an integer is a number
 
 
 def test_segment_vocabulary_is_the_synthetic_words():
@@ -380,6 +391,38 @@ def test_yield_needs_the_target_slowest_while_it_waits():
     late = np.stack([x - x[-1] - 3.0, np.zeros(T)], 1)
     assert yields(SyntheticConfig(), late) == []
     assert yields(SyntheticConfig(yield_wait_lag=5.0), late) == [("Yield", 1)]
+
+
+def test_yield_needs_an_extrapolated_other_to_be_moving():
+    """An other that reaches the shared area only on its extension (after the window)
+    counts only if it is still moving at its last step: two vehicles standing at a red
+    light, one nearer the crossing, are no yield yet (``yield_other_moving``)."""
+    a = Lane("A", np.array([[-100.0, 0.0], [-1.0, 0.0]]), successors=("I",))
+    i_ = Lane("I", np.array([[-1.0, 0.0], [3.0, 0.0], [8.0, 0.0]]), is_intersection=True,
+              predecessors=("A",), successors=("B",))
+    b = Lane("B", np.array([[8.0, 0.0], [100.0, 0.0]]), predecessors=("I",))
+    c = Lane("C", np.array([[2.0, -100.0], [2.0, -2.0]]), successors=("J",))
+    j_ = Lane("J", np.array([[2.0, -2.0], [2.0, 3.0], [2.0, 8.0]]), is_intersection=True,
+              predecessors=("C",), successors=("D",))
+    d = Lane("D", np.array([[2.0, 8.0], [2.0, 100.0]]), predecessors=("J",))
+    target, _ = _junction_target()
+    target = target - np.array([1.5, 0.0])  # ends at x = -4.5 on A, at 1 m/s
+    t = np.arange(T)
+
+    def other(v_end):  # up the x = 2 road, slowing to v_end, ending at y = -2.5 on C
+        v = np.clip(8.0 - 0.4 * t, v_end, None)
+        y = np.cumsum(v * DT)
+        return np.stack([np.full(T, 2.0), y - y[-1] - 2.5], 1)
+
+    def yields(cfg, v_end):
+        sc = make_scene([target, other(v_end)], [a, i_, b, c, j_, d])
+        ann = annotate([sc], cfg, return_segments=True)
+        return [(tk, r) for tk, s, e, r in ann.segments[0][0] if tk == "Yield"]
+
+    assert SyntheticConfig().yield_other_moving is True
+    assert yields(SyntheticConfig(), 1.0) == [("Yield", 1)]  # still rolling into the junction
+    assert yields(SyntheticConfig(), 0.0) == []  # standing at the line: it has not passed
+    assert yields(SyntheticConfig(yield_other_moving=False), 0.0) == [("Yield", 1)]
 
 
 def _fork_scene(ways="SL"):

@@ -56,7 +56,10 @@ Yield Agent#k       paths meet (within ``yield_buffer``, or cross), the other ag
                     on its approach (drops by ``yield_min_slowdown`` or nearly stops), slowest
                     (within ``yield_stop_speed`` of its least speed) at most ``yield_wait_lag``
                     after the other reaches the area (it waits for the other, rather than
-                    slowing for its own turn after it passed). Paths
+                    slowing for its own turn after it passed); an other that reaches the
+                    area only after the window must still be moving at its last step
+                    (``yield_other_moving``: one standing at a red light has not passed
+                    first, whatever its extrapolated path says). Paths
                     are the window trajectories at ``yield_time_step``; with a map, at a
                     junction they are extended along the lane graph (``yield_extend`` metres,
                     arrival times extrapolated) because the meeting area often lies beyond
@@ -187,6 +190,9 @@ class SyntheticConfig:
     #   step within yield_stop_speed of it) comes at most this long after the other reaches
     #   the shared area: it waits for the other rather than slowing for its own turn (100 s,
     #   longer than any gap between the two arrivals, turns the test off)
+    yield_other_moving: bool = True  # an other agent that reaches the shared area only on
+    #   its extension (after the window) must be moving (``yield_stop_speed`` or faster) at
+    #   its last observed step: two vehicles standing at a red light are no yield yet
     yield_time_step: float = 0.2  # s; paths are compared at this resolution (>= dt)
     yield_extend: float = 20.0  # m; paths extended along junction lanes beyond the window
     yield_extend_speed: float = 2.0  # m/s; least speed assumed on those extensions
@@ -208,6 +214,14 @@ class SyntheticConfig:
     def __post_init__(self) -> None:
         for f in dataclasses.fields(self):
             v = getattr(self, f.name)
+            # the type of the default ("false" from a JSON file is truthy; "5" no number)
+            want = type(f.default)
+            ok = isinstance(v, bool) if want is bool else not isinstance(v, bool) and (
+                isinstance(v, (int, float)) if want is float else isinstance(v, want))
+            if not ok:
+                kind = {bool: "true or false", int: "an integer", float: "a number",
+                        str: "a string"}.get(want, want.__name__)
+                raise ValueError(f"SyntheticConfig.{f.name} must be {kind}, got {v!r}")
             if isinstance(v, bool):
                 continue
             if isinstance(v, (int, float)) and (not math.isfinite(v) or v < 0):
@@ -2108,7 +2122,8 @@ def _yield(ch: _Chunk, cfg: SyntheticConfig, pairs, speed: np.ndarray, lane=None
         slowest = np.argmax(win & (v <= vmin[:, None] + cfg.yield_stop_speed), 1)
         # the other's tests, on the rows still in question
         o = np.nonzero(has_i & future & pre_i & slow_ok)[0] if prune else ar
-        has_j, pre_j, gap_ok, init_ok, wait_ok = (np.zeros(Q, bool) for _ in range(5))
+        has_j, pre_j, gap_ok, init_ok, wait_ok, moving_ok = (np.zeros(Q, bool)
+                                                              for _ in range(6))
         tj_e, dstart = np.zeros(Q), np.zeros(Q, pi.dtype)
         if len(o):
             pio, vio, pjo, vjo, eio = pi[o], vi[o], pj[o], vj[o], ei[o]
@@ -2130,11 +2145,23 @@ def _yield(ch: _Chunk, cfg: SyntheticConfig, pairs, speed: np.ndarray, lane=None
             dstart[o] = np.where(before_e, ds, big).min(1)
             init_ok[o] = dstart[o] > cfg.yield_initial_distance
             wait_ok[o] = slowest[o] <= tj_e[o] + cfg.yield_wait_lag / dt
+            # an arrival only on the other's extension (after the window) counts if it is
+            # still moving at its last observed step
+            moving_ok[o] = tj_e[o] <= T - 1
+            if cfg.yield_other_moving:
+                late = o[~moving_ok[o]]
+                if len(late):
+                    jl = j[late]
+                    last = T - 1 - np.argmax(ch.valid[jl][:, ::-1], 1)
+                    moving_ok[late] = speed[jl, last] >= cfg.yield_stop_speed
+            else:
+                moving_ok[o] = True
         pre_ok = pre_i & pre_j
-        y = has_i & has_j & gap_ok & future & pre_ok & init_ok & slow_ok & wait_ok
+        y = has_i & has_j & gap_ok & future & pre_ok & init_ok & slow_ok & wait_ok & moving_ok
         return y, ti_e, tj_e, dict(i=i, j=j, has_i=has_i, has_j=has_j, si=ti_e, sj=tj_e,
                                    gap_ok=gap_ok, future=future, pre_ok=pre_ok,
                                    init_ok=init_ok, slow_ok=slow_ok, wait_ok=wait_ok,
+                                   moving_ok=moving_ok,
                                    drop=drop, vmin=vmin, dstart=dstart, slowest=slowest)
 
     i_, j_, pi_, vi_, ti_, pj_, vj_, tj_ = i, j, pi, vi, ti, pj, vj, tj
