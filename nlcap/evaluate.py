@@ -58,7 +58,8 @@ def evaluate(ds: SceneDataset, model=None, *, split: str = "test", seed: int = 0
     """Metrics of ``model`` (None: constant velocity) on ``split`` of ``ds``.
 
     ``MR@1s`` / ``MR@3s``: the share of agents whose best endpoint is more than
-    ``miss_threshold`` metres off (Argoverse's miss rate; 2 m by default).
+    ``miss_threshold`` metres off (Argoverse's miss rate; 2 m by default). The 3 s metrics
+    are over the ``agents`` valid at 3 s, the 1 s metrics over ``agents@1s``.
 
     ``noise_scale`` multiplies the model's latent noise in every pass (see
     :meth:`NlcapModel.forward`); 1 evaluates the model as trained.
@@ -221,7 +222,9 @@ def evaluate(ds: SceneDataset, model=None, *, split: str = "test", seed: int = 0
         for c, name in (("i", ""), ("a", "_argoverse")):
             res[f"minADE@{tag}s{name}"] = M.nanmean_count(cat[f"ade{tag}{c}"])[0]
             res[f"minFDE@{tag}s{name}"] = M.nanmean_count(cat[f"fde{tag}{c}"])[0]
-        res[f"MR@{tag}s"] = M.miss_rate(cat[f"fde{tag}i"], miss_threshold)[0]
+        res[f"MR@{tag}s"], n_at = M.miss_rate(cat[f"fde{tag}i"], miss_threshold)
+        if tag == "1":  # the 3 s metrics are over ``agents``; those valid at 1 s may differ
+            res["agents@1s"] = n_at
     res["miss_threshold_m"] = float(miss_threshold)
     if cat["ent"].size:
         res["entropy"] = M.nanmean_count(cat["ent"])[0]

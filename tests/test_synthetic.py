@@ -620,7 +620,27 @@ def test_seeded_determinism_and_batch_independence():
     assert describe(sc, SyntheticConfig(chunk_scenes=7), seed=5) == a
     assert describe(sc, seed=5, workers=2) == a
     assert describe(sc, seed=6) != a  # ties broken differently with another seed
+    # enough trajectories for a forked share (80 above run in one process)
+    big = many_scenes(520, seed=1)
+    assert len(syn._split_by_agents(list(range(520)), [2] * 520, 2)) == 2
+    assert describe(big, seed=5, workers=2) == describe(big, seed=5)
 
+
+def test_worker_shares_split_by_trajectories():
+    """``workers`` splits scenes into consecutive shares of near-equal trajectories (so a
+    few big real scenes are shared out as well as many small ones), and forks only where
+    each share holds ``_SHARE_AGENTS`` (a pool costs more than labelling fewer)."""
+    split = syn._split_by_agents
+    assert syn._SHARE_AGENTS == 512
+    assert split([0, 1, 2, 3], [94] * 4, 2) == [[0, 1, 2, 3]]  # 4 nuScenes-sized scenes
+    assert split(list(range(8)), [94] * 8, 2) == [list(range(8))]  # 752: still one
+    assert split(list(range(12)), [94] * 12, 2) == [list(range(6)), list(range(6, 12))]
+    assert split(list(range(10)), [3] * 10, 2) == [list(range(10))]
+    assert split(list(range(400)), [3] * 400, 2) == [list(range(200)), list(range(200, 400))]
+    assert split(list(range(6)), [600] * 6, 3) == [[0, 1], [2, 3], [4, 5]]
+    assert split([5, 7, 9], [2000, 1, 1], 2) == [[5], [7, 9]]  # cut nearest an equal share
+    assert split([5, 7, 9], [2000, 1, 1], 1) == [[5, 7, 9]]
+    assert split([], [], 2) == []
 
 def test_chain_is_ordered_non_overlapping_and_capped():
     sc = many_scenes(30, seed=1)

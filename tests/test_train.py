@@ -254,6 +254,9 @@ def test_cv_evaluation_and_horizons(tiny):
     assert res["model"] == "constant_velocity" and res["n_samples"] == 1
     assert res["minFDE@3s"] >= res["minFDE@1s"]
     assert res["miss_threshold_m"] == 2.0
+    # the 1 s metrics are over the agents valid at 1 s: on these gapless tracks, at least
+    # the agents valid at the later horizon
+    assert isinstance(res["agents@1s"], int) and res["agents@1s"] >= res["agents"] > 0
     # the miss rate falls as the threshold grows, and nothing misses by a kilometre
     rates = [evaluate(ds, None, split="all", miss_threshold=m)["MR@3s"] for m in (0.01, 2.0, 1e3)]
     assert rates[0] > 0.5 and rates[0] >= rates[1] >= rates[2] == 0.0

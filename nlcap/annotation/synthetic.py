@@ -350,6 +350,26 @@ _FORK_STATE: tuple | None = None  # what forked workers read (set only around a 
 _FORK_SUBCHUNK = 512
 
 
+#: fewest trajectories a share must hold for ``workers`` to fork. A pool costs tens of ms,
+#: more as this process grows; ``python bench/share_size.py`` (two runs, bench/README.md)
+#: found 2 workers slower than one process up to about 400 trajectories in all, on SUMO and
+#: real scenes alike, and 0.75-1.28x from about 650 to 1,900. The old rule, 64 scenes a
+#: share, forked from about 370 SUMO trajectories
+_SHARE_AGENTS = 512
+
+
+def _split_by_agents(idx: list[int], n_agents: list[int], w: int) -> list[list[int]]:
+    """Consecutive parts of ``idx``: as many as ``w``, fewer where a part would hold under
+    ``_SHARE_AGENTS`` agents, each cut where the running count of agents comes nearest to
+    an equal share."""
+    c = np.cumsum(np.asarray(n_agents, np.int64))
+    total = int(c[-1]) if len(c) else 0
+    k = max(1, min(w, total // _SHARE_AGENTS))
+    cuts = [int(np.argmin(np.abs(c - total * p / k))) + 1 for p in range(1, k)]
+    edges = sorted(set([0, *cuts, len(idx)]))
+    return [idx[a:b] for a, b in zip(edges[:-1], edges[1:]) if b > a]
+
+
 def _label_part(scenes, part: list[int], cfg: SyntheticConfig, seed: int, want: bool,
                 size: int):
     """Label the scenes ``part`` (one (T, n_past, dt) group) in chunks of ``size``; the
@@ -378,9 +398,10 @@ def annotate(scenes: Sequence[Scene] | Iterable[Scene], config: SyntheticConfig 
              seed: int = 0, return_segments: bool = False, workers: int = 1) -> Annotation:
     """Run every filter and the chain over ``scenes``; see :class:`Annotation`.
 
-    ``workers > 1`` splits each group of scenes into that many equal shares: this process
-    labels one while forked processes label the others (POSIX; elsewhere, or for fewer
-    than 64 scenes a share, it all runs here). The result does not depend on ``workers``.
+    ``workers > 1`` splits each group of scenes into that many shares of near-equal
+    trajectories: this process labels one while forked processes label the others (POSIX;
+    elsewhere, or for fewer than ``_SHARE_AGENTS`` trajectories a share, it all runs here).
+    The result does not depend on ``workers``.
     """
     global _FORK_STATE
     cfg = config or SyntheticConfig()
@@ -395,10 +416,9 @@ def annotate(scenes: Sequence[Scene] | Iterable[Scene], config: SyntheticConfig 
     import multiprocessing as mp
 
     w = max(1, workers) if "fork" in mp.get_all_start_methods() else 1
-    shares = []  # each group split into w near-equal parts of at least 64 scenes
+    shares = []  # each group split into w parts of near-equal agents, at least _SHARE_AGENTS
     for idx in groups.values():
-        size = max(64, -(-len(idx) // w))
-        shares += [idx[k: k + size] for k in range(0, len(idx), size)]
+        shares += _split_by_agents(idx, [scenes[i].n_agents for i in idx], w)
     if w > 1 and len(shares) > 1:
         w = min(w, len(shares))
         mine = list(range(0, len(shares), w))

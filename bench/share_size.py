@@ -1,0 +1,77 @@
+"""When ``describe(..., workers=2)`` gains: one process against two, by call size.
+
+    python bench/share_size.py [--quick] [--json]
+
+Labels the first n SUMO scenes (simulated once, not timed) and, where
+``../shared/data/real`` is present, the WOMD and ScenarioNet samples repeated k times, in
+one process and with 2 workers forced to fork whatever the size
+(``synthetic._SHARE_AGENTS = 1``); best of a few runs each, wall clock. The ratio (one
+process's time over the workers') shows from how many trajectories a pool pays for itself,
+which is what ``_SHARE_AGENTS`` is set from. Not a timed test: run it on a quiet machine.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+REAL = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "real"
+
+
+def _best(fn, repeats: int) -> float:
+    best = float("inf")
+    for _ in range(repeats):
+        t = time.perf_counter()
+        fn()
+        best = min(best, time.perf_counter() - t)
+    return best
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true", help="fewer sizes and repeats")
+    ap.add_argument("--json", action="store_true", help="print a JSON list of rows")
+    a = ap.parse_args(argv)
+    from nlcap.annotation import synthetic as syn
+    from nlcap.sources import get_reader
+    from nlcap.sources.sumo import SimConfig, simulate
+
+    sizes = (40, 160, 320) if a.quick else (40, 80, 160, 320, 640, 1280)
+    sim = list(simulate(SimConfig(scenes=max(sizes), seed=11, workers=2)))
+    cases = [(f"sumo x{n}", sim[:n]) for n in sizes]
+    for source in ("womd", "scenarionet"):
+        if (REAL / source).is_dir():
+            scenes = list(get_reader(source).scenes(REAL / source))
+            cases += [(f"{source} x{k * len(scenes)}", scenes * k)
+                      for k in ((2, 8) if a.quick else (2, 4, 8, 16))]
+    reps = 3 if a.quick else 5
+    keep = syn._SHARE_AGENTS
+    syn._SHARE_AGENTS = 1  # fork at any size
+    rows = []
+    try:
+        syn.describe(sim[:40])  # warm up
+        for name, batch in cases:
+            t1 = _best(lambda: syn.describe(batch), reps)
+            t2 = _best(lambda: syn.describe(batch, workers=2), reps)
+            rows.append({"case": name, "trajectories": sum(s.n_agents for s in batch),
+                         "one_process_ms": round(t1 * 1e3, 1),
+                         "two_workers_ms": round(t2 * 1e3, 1), "ratio": round(t1 / t2, 2)})
+    finally:
+        syn._SHARE_AGENTS = keep
+    if a.json:
+        print(json.dumps(rows, indent=1))
+    else:
+        print(f"{'case':18s} {'trajectories':>12s} {'1 process ms':>12s} {'2 workers ms':>12s}"
+              f" {'ratio':>6s}")
+        for r in rows:
+            print(f"{r['case']:18s} {r['trajectories']:12d} {r['one_process_ms']:12.1f} "
+                  f"{r['two_workers_ms']:12.1f} {r['ratio']:6.2f}")
+        print(f"(the labeller forks where each share holds {keep} trajectories or more)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
