@@ -480,7 +480,8 @@ def main(argv=None) -> int:
     ap.add_argument("--data", default="", help="read a simulated dataset instead")
     ap.add_argument("--examples", type=int, default=0, help="print N failing cases per token")
     ap.add_argument("--config", default="{}",
-                    help='labeller settings to change, as JSON (e.g. \'{"yield_other_moving": false}\')')
+                    help="labeller settings to change, as JSON (e.g. '{\"yield_other_moving\": 0}');"
+                    " the speed words' reference and the agent selection read them too")
     a = ap.parse_args(argv)
     t = time.perf_counter()
     scenes = load_or_simulate(a)

@@ -41,11 +41,11 @@ def main(argv=None) -> int:
 
     sizes = (40, 160, 320) if a.quick else (40, 80, 160, 320, 640, 1280)
     sim = list(simulate(SimConfig(scenes=max(sizes), seed=11, workers=2)))
-    cases = [(f"sumo x{n}", sim[:n]) for n in sizes]
+    cases = [(f"sumo, {n} scenes", sim[:n]) for n in sizes]
     for source in ("womd", "scenarionet"):
         if (REAL / source).is_dir():
             scenes = list(get_reader(source).scenes(REAL / source))
-            cases += [(f"{source} x{k * len(scenes)}", scenes * k)
+            cases += [(f"{source}, {k * len(scenes)} scenes", scenes * k)
                       for k in ((2, 8) if a.quick else (2, 4, 8, 16))]
     reps = 3 if a.quick else 5
     keep = syn._SHARE_AGENTS
@@ -64,10 +64,10 @@ def main(argv=None) -> int:
     if a.json:
         print(json.dumps(rows, indent=1))
     else:
-        print(f"{'case':18s} {'trajectories':>12s} {'1 process ms':>12s} {'2 workers ms':>12s}"
+        print(f"{'case':22s} {'trajectories':>12s} {'1 process ms':>12s} {'2 workers ms':>12s}"
               f" {'ratio':>6s}")
         for r in rows:
-            print(f"{r['case']:18s} {r['trajectories']:12d} {r['one_process_ms']:12.1f} "
+            print(f"{r['case']:22s} {r['trajectories']:12d} {r['one_process_ms']:12.1f} "
                   f"{r['two_workers_ms']:12.1f} {r['ratio']:6.2f}")
         print(f"(the labeller forks where each share holds {keep} trajectories or more)")
     return 0

@@ -73,7 +73,7 @@ def test_config_units_and_validation():
     # a setting of the wrong type, as a hand-written JSON file may give it, is refused by
     # name ("false" would otherwise be true, "5" no number)
     for bad, msg in (({"use_lanes": "false"}, "use_lanes must be true or false"),
-                     ({"yield_other_moving": 0}, "yield_other_moving must be true or false"),
+                     ({"yield_other_moving": False}, "yield_other_moving must be a number"),
                      ({"yield_buffer": "0.5"}, "yield_buffer must be a number"),
                      ({"yield_buffer": True}, "yield_buffer must be a number"),
                      ({"max_tokens": 8.0}, "max_tokens must be an integer"),
@@ -81,6 +81,13 @@ def test_config_units_and_validation():
         with pytest.raises(ValueError, match=msg):
             SyntheticConfig.from_dict(bad)
     assert SyntheticConfig(yield_buffer=1).yield_buffer == 1  # an integer is a number
+    # numpy scalars (from a computed grid) are taken, as Python values
+    npc = SyntheticConfig(yield_buffer=np.float32(0.25), max_tokens=np.int64(6),
+                          use_lanes=np.bool_(False))
+    assert (npc.yield_buffer, npc.max_tokens, npc.use_lanes) == (0.25, 6, False)
+    assert [type(x) for x in (npc.yield_buffer, npc.max_tokens, npc.use_lanes)] == \
+        [float, int, bool]
+    json.dumps(npc.to_dict())  # stored with the dataset
 
 
 def test_segment_vocabulary_is_the_synthetic_words():
@@ -394,9 +401,11 @@ def test_yield_needs_the_target_slowest_while_it_waits():
 
 
 def test_yield_needs_an_extrapolated_other_to_be_moving():
-    """An other that reaches the shared area only on its extension (after the window)
-    counts only if it is still moving at its last step: two vehicles standing at a red
-    light, one nearer the crossing, are no yield yet (``yield_other_moving``)."""
+    """An other that reaches the shared area only on its extension (past its last observed
+    step) counts only if it is still moving then, at ``yield_stop_speed`` on average over
+    its last ``yield_other_moving`` seconds: two vehicles standing at a red light, one
+    nearer the crossing, are no yield yet. An other that got there inside the window counts
+    however it ends."""
     a = Lane("A", np.array([[-100.0, 0.0], [-1.0, 0.0]]), successors=("I",))
     i_ = Lane("I", np.array([[-1.0, 0.0], [3.0, 0.0], [8.0, 0.0]]), is_intersection=True,
               predecessors=("A",), successors=("B",))
@@ -405,7 +414,7 @@ def test_yield_needs_an_extrapolated_other_to_be_moving():
     j_ = Lane("J", np.array([[2.0, -2.0], [2.0, 3.0], [2.0, 8.0]]), is_intersection=True,
               predecessors=("C",), successors=("D",))
     d = Lane("D", np.array([[2.0, 8.0], [2.0, 100.0]]), predecessors=("J",))
-    target, _ = _junction_target()
+    target, crossing = _junction_target()
     target = target - np.array([1.5, 0.0])  # ends at x = -4.5 on A, at 1 m/s
     t = np.arange(T)
 
@@ -414,15 +423,31 @@ def test_yield_needs_an_extrapolated_other_to_be_moving():
         y = np.cumsum(v * DT)
         return np.stack([np.full(T, 2.0), y - y[-1] - 2.5], 1)
 
-    def yields(cfg, v_end):
-        sc = make_scene([target, other(v_end)], [a, i_, b, c, j_, d])
+    def yields(cfg, track, end=T):
+        valid = np.ones((2, T), bool)
+        valid[1, end:] = False  # the other's track ends early (occluded)
+        sc = make_scene([target, track], [a, i_, b, c, j_, d], valid=valid)
         ann = annotate([sc], cfg, return_segments=True)
         return [(tk, r) for tk, s, e, r in ann.segments[0][0] if tk == "Yield"]
 
-    assert SyntheticConfig().yield_other_moving is True
-    assert yields(SyntheticConfig(), 1.0) == [("Yield", 1)]  # still rolling into the junction
-    assert yields(SyntheticConfig(), 0.0) == []  # standing at the line: it has not passed
-    assert yields(SyntheticConfig(yield_other_moving=False), 0.0) == [("Yield", 1)]
+    cfg = SyntheticConfig()
+    assert cfg.yield_other_moving == 1.0 and cfg.yield_stop_speed == 0.5
+    assert yields(cfg, other(1.0)) == [("Yield", 1)]  # still rolling into the junction
+    assert yields(cfg, other(0.0)) == []  # standing at the line: it has not passed
+    assert yields(SyntheticConfig(yield_other_moving=0.0), other(0.0)) == [("Yield", 1)]
+    # the threshold is yield_stop_speed, on the mean speed of the last second
+    assert yields(cfg, other(0.6)) == [("Yield", 1)]
+    assert yields(cfg, other(0.4)) == []
+    # a track that ends early: the extension starts at its last valid step, 1.5 s before
+    # the window's end; standing there it is no yield though it "arrives" inside the window
+    assert yields(cfg, other(0.0), end=35) == []
+    assert yields(SyntheticConfig(yield_other_moving=0.0), other(0.0), end=35) == \
+        [("Yield", 1)]
+    assert yields(cfg, other(1.0), end=35) == [("Yield", 1)]
+    # an other that crossed inside the window counts even if it stands still at the end
+    stops = crossing.copy()
+    stops[26:, 1] = stops[25, 1]  # crosses y = 0 at step 15, stands at y = 8 from step 25
+    assert yields(cfg, crossing) == yields(cfg, stops) == [("Yield", 1)]
 
 
 def _fork_scene(ways="SL"):
@@ -629,7 +654,8 @@ def test_seeded_determinism_and_batch_independence():
 def test_worker_shares_split_by_trajectories():
     """``workers`` splits scenes into consecutive shares of near-equal trajectories (so a
     few big real scenes are shared out as well as many small ones), and forks only where
-    each share holds ``_SHARE_AGENTS`` (a pool costs more than labelling fewer)."""
+    each share holds ``_SHARE_AGENTS`` (a pool costs more than labelling fewer); scenes
+    of several time bases fork only where two shares are that big."""
     split = syn._split_by_agents
     assert syn._SHARE_AGENTS == 512
     assert split([0, 1, 2, 3], [94] * 4, 2) == [[0, 1, 2, 3]]  # 4 nuScenes-sized scenes
@@ -638,9 +664,35 @@ def test_worker_shares_split_by_trajectories():
     assert split(list(range(10)), [3] * 10, 2) == [list(range(10))]
     assert split(list(range(400)), [3] * 400, 2) == [list(range(200)), list(range(200, 400))]
     assert split(list(range(6)), [600] * 6, 3) == [[0, 1], [2, 3], [4, 5]]
-    assert split([5, 7, 9], [2000, 1, 1], 2) == [[5], [7, 9]]  # cut nearest an equal share
-    assert split([5, 7, 9], [2000, 1, 1], 1) == [[5, 7, 9]]
+    assert split([5, 7, 9, 11], [600, 1, 1, 600], 2) == [[5, 7], [9, 11]]  # nearest equal
+    # lumpy scenes: a part left under _SHARE_AGENTS joins its smaller neighbour
+    assert split([5, 7, 9], [2000, 1, 1], 2) == [[5, 7, 9]]
+    assert split([5, 7], [1000, 30], 2) == [[5, 7]]
+    assert split([0, 1, 2], [1000, 100, 2000], 3) == [[0, 1], [2]]
+    assert split(list(range(5)), [600, 600, 100, 600, 600], 4) == [[0], [1], [2, 3], [4]]
     assert split([], [], 2) == []
+
+
+def test_small_calls_do_not_fork(monkeypatch):
+    """Scenes of two time bases make two shares of a few trajectories: no pool for them;
+    enough trajectories for two shares of ``_SHARE_AGENTS`` do start one."""
+    import multiprocessing
+
+    calls = []
+    real = multiprocessing.get_context
+
+    def spy(method=None):
+        calls.append(method)
+        return real(method)
+
+    monkeypatch.setattr(multiprocessing, "get_context", spy)
+    a, b = many_scenes(6), many_scenes(6, seed=3)
+    b = [make_scene(list(s.positions), [LANE0, LANE1], sid=f"b{k}", n_past=15)
+         for k, s in enumerate(b)]
+    want = describe(a + b)
+    assert describe(a + b, workers=2) == want and calls == []
+    big = many_scenes(520, seed=2)
+    assert describe(big, workers=2) == describe(big) and calls == ["fork"]
 
 def test_chain_is_ordered_non_overlapping_and_capped():
     sc = many_scenes(30, seed=1)

@@ -57,9 +57,10 @@ Yield Agent#k       paths meet (within ``yield_buffer``, or cross), the other ag
                     (within ``yield_stop_speed`` of its least speed) at most ``yield_wait_lag``
                     after the other reaches the area (it waits for the other, rather than
                     slowing for its own turn after it passed); an other that reaches the
-                    area only after the window must still be moving at its last step
-                    (``yield_other_moving``: one standing at a red light has not passed
-                    first, whatever its extrapolated path says). Paths
+                    area only on its extension, past its last observed step, must still
+                    be moving then (at ``yield_stop_speed`` on average over its last
+                    ``yield_other_moving`` seconds: one standing at a red light has not
+                    passed first, whatever its extrapolated path says). Paths
                     are the window trajectories at ``yield_time_step``; with a map, at a
                     junction they are extended along the lane graph (``yield_extend`` metres,
                     arrival times extrapolated) because the meeting area often lies beyond
@@ -97,6 +98,7 @@ import dataclasses
 import hashlib
 import itertools
 import math
+import numbers
 import operator
 from dataclasses import dataclass
 from typing import Any, Iterable, Sequence
@@ -190,9 +192,10 @@ class SyntheticConfig:
     #   step within yield_stop_speed of it) comes at most this long after the other reaches
     #   the shared area: it waits for the other rather than slowing for its own turn (100 s,
     #   longer than any gap between the two arrivals, turns the test off)
-    yield_other_moving: bool = True  # an other agent that reaches the shared area only on
-    #   its extension (after the window) must be moving (``yield_stop_speed`` or faster) at
-    #   its last observed step: two vehicles standing at a red light are no yield yet
+    yield_other_moving: float = 1.0  # s; an other agent that reaches the shared area only
+    #   on its extension (past its last observed step) must have moved at yield_stop_speed
+    #   or faster on average over its last this many observed seconds: two vehicles
+    #   standing at a red light are no yield yet (0 turns the test off)
     yield_time_step: float = 0.2  # s; paths are compared at this resolution (>= dt)
     yield_extend: float = 20.0  # m; paths extended along junction lanes beyond the window
     yield_extend_speed: float = 2.0  # m/s; least speed assumed on those extensions
@@ -214,14 +217,19 @@ class SyntheticConfig:
     def __post_init__(self) -> None:
         for f in dataclasses.fields(self):
             v = getattr(self, f.name)
-            # the type of the default ("false" from a JSON file is truthy; "5" no number)
+            # the type of the default ("false" from a JSON file is truthy; "5" no number);
+            # numpy scalars are taken, as the Python value
             want = type(f.default)
-            ok = isinstance(v, bool) if want is bool else not isinstance(v, bool) and (
-                isinstance(v, (int, float)) if want is float else isinstance(v, want))
+            flag = isinstance(v, (bool, np.bool_))
+            ok = flag if want is bool else not flag and isinstance(
+                v, {float: numbers.Real, int: numbers.Integral}.get(want, want))
             if not ok:
                 kind = {bool: "true or false", int: "an integer", float: "a number",
                         str: "a string"}.get(want, want.__name__)
                 raise ValueError(f"SyntheticConfig.{f.name} must be {kind}, got {v!r}")
+            if type(v) is not want:
+                v = want(v)
+                object.__setattr__(self, f.name, v)
             if isinstance(v, bool):
                 continue
             if isinstance(v, (int, float)) and (not math.isfinite(v) or v < 0):
@@ -352,21 +360,30 @@ _FORK_SUBCHUNK = 512
 
 #: fewest trajectories a share must hold for ``workers`` to fork. A pool costs tens of ms,
 #: more as this process grows; ``python bench/share_size.py`` (two runs, bench/README.md)
-#: found 2 workers slower than one process up to about 400 trajectories in all, on SUMO and
-#: real scenes alike, and 0.75-1.28x from about 650 to 1,900. The old rule, 64 scenes a
-#: share, forked from about 370 SUMO trajectories
+#: found 2 workers slower than one process up to 414 trajectories in all, on SUMO and real
+#: scenes alike, and 0.75-1.28x from 664 to 1,923. The old rule, at least 64 scenes a
+#: share, forked from 65 scenes (about 160 SUMO trajectories)
 _SHARE_AGENTS = 512
 
 
 def _split_by_agents(idx: list[int], n_agents: list[int], w: int) -> list[list[int]]:
     """Consecutive parts of ``idx``: as many as ``w``, fewer where a part would hold under
     ``_SHARE_AGENTS`` agents, each cut where the running count of agents comes nearest to
-    an equal share."""
+    an equal share; a part left under ``_SHARE_AGENTS`` (by lumpy scenes) joins its
+    smaller neighbour."""
     c = np.cumsum(np.asarray(n_agents, np.int64))
     total = int(c[-1]) if len(c) else 0
     k = max(1, min(w, total // _SHARE_AGENTS))
     cuts = [int(np.argmin(np.abs(c - total * p / k))) + 1 for p in range(1, k)]
     edges = sorted(set([0, *cuts, len(idx)]))
+    while len(edges) > 2:
+        size = [int(c[b - 1]) - (int(c[a - 1]) if a else 0) for a, b in zip(edges, edges[1:])]
+        q = int(np.argmin(size))
+        if size[q] >= _SHARE_AGENTS:
+            break
+        # drop the cut between part q and its smaller neighbour
+        left = q > 0 and (q == len(size) - 1 or size[q - 1] <= size[q + 1])
+        del edges[q if left else q + 1]
     return [idx[a:b] for a, b in zip(edges[:-1], edges[1:]) if b > a]
 
 
@@ -419,7 +436,10 @@ def annotate(scenes: Sequence[Scene] | Iterable[Scene], config: SyntheticConfig 
     shares = []  # each group split into w parts of near-equal agents, at least _SHARE_AGENTS
     for idx in groups.values():
         shares += _split_by_agents(idx, [scenes[i].n_agents for i in idx], w)
-    if w > 1 and len(shares) > 1:
+    # fork only where two shares or more are worth it (groups of other time bases give
+    # shares of their own, however small)
+    if w > 1 and sum(sum(scenes[i].n_agents for i in sh) >= _SHARE_AGENTS
+                     for sh in shares) > 1:
         w = min(w, len(shares))
         mine = list(range(0, len(shares), w))
         theirs = [k for k in range(len(shares)) if k % w]
@@ -1811,7 +1831,8 @@ def _extensions(ch: _Chunk, cfg: SyntheticConfig, lane, agents: np.ndarray, forw
     from its first valid point back along its lane and unique predecessors. Only when an
     intersection lane is involved (a junction, including one the agent is about to enter),
     at most ``yield_extend`` metres. Returns (points [n, E, 2], times [n, E] in window steps,
-    ok [n, E]); E = 0 without a map. With ``fan`` (forward only) the chains branch at forks
+    ok [n, E]); E = 0 without a map. A path's first point (forward; last, backward) is the
+    agent's own valid point it starts from. With ``fan`` (forward only) the chains branch at forks
     (:func:`_chain_polys`): the rows are paths, at least one per agent (empty where it has
     none), ordered by agent, and a fourth array gives each path's agent (row of ``agents``).
     """
@@ -1887,16 +1908,24 @@ def _extensions(ch: _Chunk, cfg: SyntheticConfig, lane, agents: np.ndarray, forw
     ext = x0 + w * (x1 - x0)
     v = np.maximum(speed[a, st].astype(np.float64), cfg.yield_extend_speed)
     tt = st[:, None] + (qa_c / v[:, None] / dt if forward else -qa_c / v[:, None] / dt)
-    E = int(okq.sum(1).max())
+    # each path starts at the agent's own point (the anchor, at its step): a track that
+    # ends (or starts) inside the window joins its extension there, not across the
+    # window's columns after (before) it, which are not valid
+    E = int(okq.sum(1).max()) + 1
     nr = n if own is None else len(own)
     P = np.zeros((nr, E, 2), np.float32)
     Tt = np.zeros((nr, E))
     ok = np.zeros((nr, E), bool)
-    # okq is a prefix of each row: forward rows start at column 0; backward ones run far
-    # to near, right-aligned (column E - 1 is the nearest point)
+    # okq is a prefix of each row: forward rows start at column 0 (the anchor) and run
+    # out; backward ones run far to near, right-aligned (column E - 1 is the anchor)
+    ra = rows_a if own is None else pos[ar]
+    anchor = 0 if forward else E - 1
+    P[ra, anchor] = ch.pos[a, st]
+    Tt[ra, anchor] = st
+    ok[ra, anchor] = True
     rr, cc = np.nonzero(okq)
     dest = rows_a[rr] if own is None else pos[rr]
-    dc = cc if forward else E - 1 - cc
+    dc = cc + 1 if forward else E - 2 - cc
     P[dest, dc] = ext[rr, cc]
     Tt[dest, dc] = tt[rr, cc]
     ok[dest, dc] = True
@@ -2021,6 +2050,22 @@ def _crossings(blocks_a, blocks_b, na: int, nb: int):
 _YIELD_TWO_PASS = True
 
 
+def _end_speed(ch: _Chunk, agents: np.ndarray, seconds: float) -> np.ndarray:
+    """Mean speed (m/s) of ``agents`` over their last ``seconds`` observed: the distance
+    from their first valid point in that span to their last valid one, over the time
+    between them (0 where the span holds one valid point)."""
+    v = ch.valid[agents]
+    T = v.shape[1]
+    last = T - 1 - np.argmax(v[:, ::-1], 1)
+    w = max(1, int(round(seconds / ch.dt)))
+    tt = np.arange(T)[None, :]
+    first = np.argmax(v & (tt >= (last - w)[:, None]), 1)
+    d = ch.pos[agents, last] - ch.pos[agents, first]
+    span = (last - first) * ch.dt
+    dist = np.sqrt((d.astype(np.float64) ** 2).sum(-1))
+    return np.where(span > 0, dist / np.maximum(span, 1e-12), 0.0)
+
+
 def _yield(ch: _Chunk, cfg: SyntheticConfig, pairs, speed: np.ndarray, lane=None,
            debug: dict | None = None, heading: np.ndarray | None = None):
     """Yield segments: the target reaches the area where its path meets the other's more
@@ -2078,6 +2123,8 @@ def _yield(ch: _Chunk, cfg: SyntheticConfig, pairs, speed: np.ndarray, lane=None
     vi = np.concatenate([ch.valid[i][:, idx], fOi], 1)
     ti = np.concatenate([np.broadcast_to(idx.astype(float), (len(i), n)), fTi], 1)
     pj = np.concatenate([bP[rj], P[j][:, idx], fP[rja]], 1)
+    j_ext = bP.shape[1] + n + 1  # pj's first column on the other's forward extension
+    #   (past the anchor: its last observed point)
     vj = np.concatenate([bO[rj], ch.valid[j][:, idx], fO[rja]], 1)
     tj = np.concatenate([bT[rj], np.broadcast_to(idx.astype(float), (len(j), n)), fT[rja]], 1)
     b = cfg.yield_buffer
@@ -2165,17 +2212,14 @@ def _yield(ch: _Chunk, cfg: SyntheticConfig, pairs, speed: np.ndarray, lane=None
             dstart[o] = np.where(before_e, ds, big).min(1)
             init_ok[o] = dstart[o] > cfg.yield_initial_distance
             wait_ok[o] = slowest[o] <= tj_e[o] + cfg.yield_wait_lag / dt
-            # an arrival only on the other's extension (after the window) counts if it is
-            # still moving at its last observed step
-            moving_ok[o] = tj_e[o] <= T - 1
-            if cfg.yield_other_moving:
-                late = o[~moving_ok[o]]
-                if len(late):
-                    jl = j[late]
-                    last = T - 1 - np.argmax(ch.valid[jl][:, ::-1], 1)
-                    moving_ok[late] = speed[jl, last] >= cfg.yield_stop_speed
-            else:
-                moving_ok[o] = True
+            # an arrival only on the other's forward extension (past its last observed
+            # step) counts if the other still moves then: its mean speed over its last
+            # yield_other_moving seconds observed
+            moving_ok[o] = True
+            late = o[ej >= j_ext] if cfg.yield_other_moving > 0 else o[:0]
+            if len(late):
+                moving_ok[late] = _end_speed(ch, j[late], cfg.yield_other_moving) \
+                    >= cfg.yield_stop_speed
         pre_ok = pre_i & pre_j
         y = has_i & has_j & gap_ok & future & pre_ok & init_ok & slow_ok & wait_ok & moving_ok
         return y, ti_e, tj_e, dict(i=i, j=j, has_i=has_i, has_j=has_j, si=ti_e, sj=tj_e,
