@@ -15,19 +15,11 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-import time
 from pathlib import Path
 
-REAL = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "real"
+sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-
-def _best(fn, repeats: int) -> float:
-    best = float("inf")
-    for _ in range(repeats):
-        t = time.perf_counter()
-        fn()
-        best = min(best, time.perf_counter() - t)
-    return best
+from speed_annotate import REAL, _best  # noqa: E402  (the labeller bench's timer and samples)
 
 
 def main(argv=None) -> int:
