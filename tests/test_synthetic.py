@@ -296,6 +296,50 @@ def test_yield_at_a_crossing():
     assert "Yield" not in seg_tokens(ann2)
 
 
+def test_yield_path_keeps_a_track_s_last_observed_point():
+    """Paths are compared at ``yield_time_step`` (every second step here), but a track that
+    ends between two sampled steps keeps its last observed point: the other is last seen
+    0.4 m from the target's path (inside ``yield_buffer``), at step 25, one step after the
+    sampled step 24, 1.2 m short of it."""
+    target, other = yield_scene()
+    other = other + np.array([0.0, 0.4])  # y = -1.2 at step 24, -0.4 at 25, 0.4 at 26
+
+    def yields(end):
+        valid = np.ones((2, T), bool)
+        valid[1, end:] = False  # the other is occluded from step ``end`` on
+        ann = annotate([make_scene([target, other], valid=valid)], return_segments=True)
+        return [(s, r) for t, s, e, r in ann.segments[0][0] if t == "Yield"]
+
+    assert yields(T) == yields(27) == [(26, 1)]  # reaches the area at step 26
+    assert yields(26) == [(25, 1)]  # seen last at step 25, inside the area
+    assert yields(25) == []  # seen last at step 24, 1.2 m short of the target's path
+
+
+def test_window_samples_hold_first_and_last_observed_steps():
+    """The helper behind that: a track's first and last valid steps take the place of the
+    invalid sampled columns just before and after them; valid columns are never replaced."""
+    p = line(5.0)
+    valid = np.ones((3, T), bool)
+    valid[2] = False  # never observed: no column
+    valid[0, :7] = False  # first valid step 7 (not sampled: columns hold 6 and 8)
+    valid[0, 31:] = False  # last valid step 30 (sampled)
+    valid[1, 41:] = False  # last valid step 40; first 0
+    valid[1, 21] = False  # a gap inside the track is left as it is
+    sc = make_scene([p, p + 1.0, p + 2.0], valid=valid)
+    ch = syn._Chunk([sc], SyntheticConfig())
+    idx = np.append(np.arange(0, T, 4), T - 1)  # steps 0, 4, ..., 48, 49
+    P, V, Tm = syn._window_samples(ch, idx)
+    assert not V[2].any() and (Tm[2] == idx).all()
+    col = {int(s): c for c, s in enumerate(idx)}
+    # agent 0: step 7 sits in the column of step 4, step 30 in that of step 32
+    assert Tm[0, col[4]] == 7 and V[0, col[4]] and np.allclose(P[0, col[4]], ch.pos[0, 7])
+    assert Tm[0, col[32]] == 30 and V[0, col[32]] and np.allclose(P[0, col[32]], ch.pos[0, 30])
+    assert not V[0, col[0]] and not V[0, col[36]]
+    assert V[0, col[8]] and Tm[0, col[8]] == 8  # valid samples stay
+    # agent 1: step 40 is sampled (no change); the gap at 21 is not a column
+    assert (Tm[1] == idx).all() and (V[1] == valid[1, idx]).all()
+
+
 def test_yield_beyond_the_window_through_a_junction_lane():
     """The target stops inside the junction before the crossing point; its path meets the
     other's only along its junction lane (beyond the window): Yield needs the map."""

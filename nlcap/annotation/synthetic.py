@@ -61,7 +61,8 @@ Yield Agent#k       paths meet (within ``yield_buffer``, or cross), the other ag
                     be moving then (at ``yield_stop_speed`` on average over its last
                     ``yield_other_moving`` seconds: one standing at a red light has not
                     passed first, whatever its extrapolated path says). Paths
-                    are the window trajectories at ``yield_time_step``; with a map, at a
+                    are the window trajectories at ``yield_time_step`` (with each track's
+                    first and last observed points, sampled or not); with a map, at a
                     junction they are extended along the lane graph (``yield_extend`` metres,
                     arrival times extrapolated) because the meeting area often lies beyond
                     the window's end: from the lane under the agent's end (start) point that
@@ -2066,6 +2067,35 @@ def _end_speed(ch: _Chunk, agents: np.ndarray, seconds: float) -> np.ndarray:
     return np.where(span > 0, dist / np.maximum(span, 1e-12), 0.0)
 
 
+def _window_samples(ch: _Chunk, idx: np.ndarray):
+    """Yield's window paths: every agent's points at the sampled steps ``idx`` (which hold
+    the window's first and last steps), as ``[N, n, 2]`` points, validity and times in
+    window steps.
+
+    A track that starts or ends inside the window keeps its own first and last observed
+    points: where such a step is not a sampled one, it takes the place of the (invalid)
+    sampled column just before its first step and just after its last. The path then runs
+    on to the point where its lane extension is anchored (:func:`_extensions`) instead of
+    stopping up to ``yield_time_step`` short of it. Valid sampled points are never
+    replaced."""
+    P = ch.pos[:, idx]
+    V = ch.valid[:, idx]
+    Tm = np.broadcast_to(idx.astype(float), V.shape).copy()
+    T = ch.valid.shape[1]
+    a = np.flatnonzero(ch.valid.any(1))
+    va = ch.valid[a]
+    last = T - 1 - np.argmax(va[:, ::-1], 1)
+    first = np.argmax(va, 1)
+    for st, c in ((last, np.searchsorted(idx, last, side="left")),  # the column at or after
+                  (first, np.searchsorted(idx, first, side="right") - 1)):  # at or before
+        fix = idx[c] != st
+        r, cc, s_ = a[fix], c[fix], st[fix]
+        P[r, cc] = ch.pos[r, s_]
+        V[r, cc] = True
+        Tm[r, cc] = s_
+    return P, V, Tm
+
+
 def _yield(ch: _Chunk, cfg: SyntheticConfig, pairs, speed: np.ndarray, lane=None,
            debug: dict | None = None, heading: np.ndarray | None = None):
     """Yield segments: the target reaches the area where its path meets the other's more
@@ -2117,16 +2147,16 @@ def _yield(ch: _Chunk, cfg: SyntheticConfig, pairs, speed: np.ndarray, lane=None
     else:
         ri = np.searchsorted(ua, i)
         fPi, fTi, fOi = fP[ri], fT[ri], fO[ri]
-    P = ch.pos
+    sP, sV, sT = _window_samples(ch, idx)
     n = len(idx)
-    pi = np.concatenate([P[i][:, idx], fPi], 1)
-    vi = np.concatenate([ch.valid[i][:, idx], fOi], 1)
-    ti = np.concatenate([np.broadcast_to(idx.astype(float), (len(i), n)), fTi], 1)
-    pj = np.concatenate([bP[rj], P[j][:, idx], fP[rja]], 1)
+    pi = np.concatenate([sP[i], fPi], 1)
+    vi = np.concatenate([sV[i], fOi], 1)
+    ti = np.concatenate([sT[i], fTi], 1)
+    pj = np.concatenate([bP[rj], sP[j], fP[rja]], 1)
     j_ext = bP.shape[1] + n + 1  # pj's first column on the other's forward extension
     #   (past the anchor: its last observed point)
-    vj = np.concatenate([bO[rj], ch.valid[j][:, idx], fO[rja]], 1)
-    tj = np.concatenate([bT[rj], np.broadcast_to(idx.astype(float), (len(j), n)), fT[rja]], 1)
+    vj = np.concatenate([bO[rj], sV[j], fO[rja]], 1)
+    tj = np.concatenate([bT[rj], sT[j], fT[rja]], 1)
     b = cfg.yield_buffer
 
     # prune: bounding boxes (expanded by the buffer) must overlap
