@@ -863,7 +863,8 @@ def test_cli_annotate_and_stats(tmp_path, capsys):
     assert main(["annotate", str(tmp_path / "missing")]) == 1
 
 
-def test_annotate_dataset_is_annotate_for_any_workers_and_batch(sim_dataset, tmp_path, capsys):
+def test_annotate_dataset_is_annotate_for_any_workers_and_batch(sim_dataset, tmp_path, capsys,
+                                                                monkeypatch):
     """Reading and labelling in forked workers, a batch of rows at a time, gives what
     :func:`annotate` gives on the whole list; so does ``nlcap annotate --workers``."""
     import shutil
@@ -871,6 +872,7 @@ def test_annotate_dataset_is_annotate_for_any_workers_and_batch(sim_dataset, tmp
     from nlcap.cli import main
     from nlcap.data import load_scenes
 
+    monkeypatch.setattr(syn, "_DS_SHARE_AGENTS", 1)  # fork however small the dataset
     ds = load_scenes(sim_dataset)
     want = annotate(list(ds), seed=3)
     seen = []
@@ -890,6 +892,40 @@ def test_annotate_dataset_is_annotate_for_any_workers_and_batch(sim_dataset, tmp
         main(["annotate", str(d), "--workers", "0"])
     assert e.value.code == 2 and "--workers: expected a positive integer" in \
         capsys.readouterr().err
+
+
+def test_annotate_dataset_forks_only_for_shares_worth_it(sim_dataset, monkeypatch):
+    """``annotate_dataset`` forks only where each worker gets ``_DS_SHARE_AGENTS``
+    trajectories (of the dataset's ``n_agents`` column) or more; fewer workers where the
+    dataset holds too few for all of them."""
+    import multiprocessing
+
+    from nlcap.data import load_scenes
+
+    pools = []  # the processes of each pool started
+    real = multiprocessing.get_context
+
+    class Ctx:
+        def __init__(self, ctx):
+            self.ctx = ctx
+
+        def Pool(self, processes=None):  # noqa: N802 (multiprocessing's name)
+            pools.append(processes)
+            return self.ctx.Pool(processes)
+
+    monkeypatch.setattr(multiprocessing, "get_context", lambda method=None: Ctx(real(method)))
+    ds = load_scenes(sim_dataset)
+    n = sum(ds.column("n_agents"))
+    assert syn._dataset_agents(ds) == n and syn._DS_SHARE_AGENTS == 1024 > n
+    want = syn.annotate_dataset(ds, seed=3).descriptions
+    assert syn.annotate_dataset(ds, seed=3, workers=2).descriptions == want
+    assert pools == []  # too few trajectories: one process
+    monkeypatch.setattr(syn, "_DS_SHARE_AGENTS", n // 2)  # two shares' worth
+    assert syn.annotate_dataset(ds, seed=3, workers=3).descriptions == want
+    assert pools == [2]  # 3 asked for, 2 started
+    monkeypatch.setattr(syn, "_DS_SHARE_AGENTS", 1)
+    assert syn.annotate_dataset(ds, seed=3, workers=3).descriptions == want
+    assert pools == [2, 3]
 
 
 class _BadRowDataset:
@@ -950,7 +986,11 @@ def test_real_samples(name, sub, capsys, tmp_path):
     from nlcap.data import load_scenes, write_scenes
 
     write_scenes(scenes, tmp_path / "ds")
-    got = syn.annotate_dataset(load_scenes(tmp_path / "ds"), workers=2, batch=2)
+    syn._DS_SHARE_AGENTS, keep = 1, syn._DS_SHARE_AGENTS  # fork for these few scenes
+    try:
+        got = syn.annotate_dataset(load_scenes(tmp_path / "ds"), workers=2, batch=2)
+    finally:
+        syn._DS_SHARE_AGENTS = keep
     assert got.descriptions == ann.descriptions and got.reasons == ann.reasons
 
 

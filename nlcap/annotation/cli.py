@@ -45,7 +45,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="JSON or YAML file overriding SyntheticConfig fields (SI units)")
     p.add_argument("--no-lanes", action="store_true", help="do not produce lane tokens")
     p.add_argument("--workers", type=positive_int, default=1, metavar="K",
-                   help="processes that read and label scenes in parallel (POSIX; the "
+                   help="processes that read and label scenes in parallel (POSIX; fewer "
+                        "where the dataset holds under 1,024 trajectories a process; the "
                         "output is the same for any value; default 1)")
     p.add_argument("--json", action="store_true", help="print the stats as JSON")
     p.set_defaults(func=cmd_annotate)

@@ -483,6 +483,20 @@ def _dataset_job(rows: tuple[int, int]):
         return _label_rows(ds, rows, cfg, seed)
 
 
+#: fewest trajectories per worker for which ``annotate_dataset`` forks: its workers read
+#: their rows too, so a pool pays for itself at smaller shares than in :func:`annotate`
+#: (``python bench/share_size.py --dataset``; see bench/README.md)
+_DS_SHARE_AGENTS = 1024
+
+
+def _dataset_agents(ds) -> int | None:
+    """Trajectories in a dataset (its ``n_agents`` column), or None where it has none."""
+    column = getattr(ds, "column", None)
+    if column is None:
+        return None
+    return int(np.sum(np.asarray(column("n_agents"), np.int64)))
+
+
 def annotate_dataset(ds, config: SyntheticConfig | None = None, seed: int = 0,
                      workers: int = 1, batch: int = 2048, progress=None) -> Annotation:
     """:func:`annotate` of every scene of a :class:`nlcap.data.SceneDataset`, read and
@@ -492,8 +506,9 @@ def annotate_dataset(ds, config: SyntheticConfig | None = None, seed: int = 0,
 
     With ``workers > 1`` (POSIX fork), forked processes each read their batches from the
     memory-mapped table and label them, so reading is parallel too (for ``nlcap annotate``
-    it takes longer than labelling); the result does not depend on ``workers`` or
-    ``batch``. ``progress(done_scenes)`` is called after each batch. A scene that cannot be
+    it takes longer than labelling); only as many as get ``_DS_SHARE_AGENTS`` trajectories
+    each (by the dataset's ``n_agents`` column, where it has one), else it all runs here.
+    The result does not depend on ``workers`` or ``batch``. ``progress(done_scenes)`` is called after each batch. A scene that cannot be
     read raises the dataset's error (it names the dataset, the row and the scene)."""
     global _DS_STATE
     cfg = config or SyntheticConfig()
@@ -503,6 +518,10 @@ def annotate_dataset(ds, config: SyntheticConfig | None = None, seed: int = 0,
     import multiprocessing as mp
 
     w = max(1, workers) if "fork" in mp.get_all_start_methods() else 1
+    if w > 1:  # fork only where each worker gets _DS_SHARE_AGENTS trajectories or more
+        agents = _dataset_agents(ds)
+        if agents is not None:
+            w = max(1, min(w, agents // _DS_SHARE_AGENTS))
     if w > 1 and n > 1:  # equal batches, a whole number per worker (however small the set)
         k = -(-n // batch)
         batch = -(-n // (-(-k // w) * w))
