@@ -31,6 +31,9 @@ run long enough). Figures, in trajectories (agents) per second:
                                         ``_workers``. Few real scenes, repeated: read them as
                                         the cost of these map and scene sizes, not as a
                                         dataset's figure
+``annotate_real_<source>_peak_mb``      (where the samples are present) the peak resident
+                                        memory, in MiB, that labelling one chunk of 512 such
+                                        scenes (the sample repeated) adds, in a fresh process
 ``annotate_load_avg_1min``              the machine's 1-minute load average when the timing
                                         ended (on a shared machine: how far to trust wall clock)
 """
@@ -90,7 +93,32 @@ def real_figures(quick: bool, workers: int) -> dict[str, float]:
             if workers > 1 else t1
         out[f"annotate_real_{source}_trajectories_per_s"] = round(agents / t1, 1)
         out[f"annotate_real_{source}_trajectories_per_s_workers"] = round(agents / tw, 1)
+        out[f"annotate_real_{source}_peak_mb"] = chunk_peak_mb(source)
     return out
+
+
+#: run in a fresh interpreter: the peak resident memory (KiB) that describe() of one chunk
+#: of 512 real scenes adds to what reading them took
+_PEAK = """
+import resource, sys
+from pathlib import Path
+from nlcap.annotation import synthetic as syn
+from nlcap.sources import get_reader
+scenes = list(get_reader(sys.argv[1]).scenes(Path(sys.argv[2]) / sys.argv[1]))
+chunk = (scenes * -(-512 // len(scenes)))[:512]
+before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+syn.describe(chunk)
+print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - before)
+"""
+
+
+def chunk_peak_mb(source: str) -> float:
+    """Peak memory (MiB) added by labelling a 512-scene chunk of ``source``'s sample."""
+    import subprocess
+
+    r = subprocess.run([sys.executable, "-c", _PEAK, source, str(REAL)], capture_output=True,
+                       text=True, check=True)
+    return round(int(r.stdout.split()[-1]) / 1024, 1)
 
 
 def run(quick: bool) -> dict[str, float]:

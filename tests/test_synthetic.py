@@ -1059,6 +1059,41 @@ def test_window_stats_equal_the_plain_gathers():
                     assert g.dtype == ref.dtype and np.array_equal(g, ref), (t, w, edge)
 
 
+@pytest.mark.parametrize("block_rows", [4096, 7, 1])
+def test_group_min_dist_is_the_min_over_all_pairs(monkeypatch, block_rows):
+    """Distances taken a block of groups at a time (groups larger than a block are a block
+    of their own) are, bit for bit, the minima over all pairs' distances, and the signed
+    offsets those of the nearest segment, as computed over all pairs at once."""
+    monkeypatch.setattr(syn, "_GROUP_ROWS", block_rows)
+    rng = np.random.default_rng(11)
+    n_pts, T = 9, 13
+    px = rng.uniform(-20, 20, (n_pts, T)).astype(np.float32)
+    py = rng.uniform(-20, 20, (n_pts, T)).astype(np.float32)
+    valid = rng.random((n_pts, T)) > 0.2
+    gsize = rng.choice([1, 2, 3, 9, 30], 40)  # short lanes and long, densely sampled ones
+    gstart = np.cumsum(gsize) - gsize
+    P = int(gsize.sum())
+    take = np.repeat(rng.integers(0, n_pts, len(gsize)), gsize)
+    sa = rng.uniform(-20, 20, (P, 2)).astype(np.float32)
+    sb = sa + rng.uniform(-3, 3, (P, 2)).astype(np.float32)
+    sb[::17] = sa[::17]  # zero-length segments too
+    big = np.float32(1e9)
+    side_of = rng.random(len(gsize)) > 0.5
+    D, Sd = syn._group_min_dist(px, py, sa, sb, take, valid, big, gstart, gsize,
+                                side_of=side_of)
+    dd = syn._point_dist_rows(px, py, sa[:, 0], sa[:, 1], sb[:, 0], sb[:, 1], take=take,
+                              valid=valid, fill=big)
+    assert np.array_equal(D, np.minimum.reduceat(dd, gstart, axis=0))
+    ex, ey = (sb - sa)[:, 0:1], (sb - sa)[:, 1:2]
+    side = ex * (py[take] - sa[:, 1:2]) - ey * (px[take] - sa[:, 0:1])
+    want = np.maximum.reduceat(np.where(dd <= np.repeat(D, gsize, axis=0),
+                                        np.sign(side) * dd, -big), gstart, axis=0)
+    assert np.array_equal(Sd[side_of], want[side_of])
+    assert not Sd[~side_of].any() and (Sd[side_of] != 0).any()
+    D2, Sd2 = syn._group_min_dist(px, py, sa, sb, take, valid, big, gstart, gsize)
+    assert np.array_equal(D2, D) and not Sd2.any()
+
+
 def test_candidate_segments_equal_the_all_pairs_box_test():
     """The lane-first search returns exactly the (agent, segment) pairs, in the same order,
     that crossing every agent with every segment of its scene and testing boxes gives."""

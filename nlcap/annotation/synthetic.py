@@ -1133,6 +1133,59 @@ def _seg_min(x: np.ndarray, start: np.ndarray, size: np.ndarray) -> np.ndarray:
     return out
 
 
+#: most (agent, segment) rows whose distances :func:`_group_min_dist` holds at once
+_GROUP_ROWS = 4096
+
+
+def _group_min_dist(px: np.ndarray, py: np.ndarray, sa: np.ndarray, sb: np.ndarray,
+                    take: np.ndarray, valid: np.ndarray, fill: float, gstart: np.ndarray,
+                    gsize: np.ndarray, side_of: np.ndarray | None = None):
+    """Per group of consecutive (point row, segment) pairs, the least distance
+    (:func:`_point_dist_rows`, bit for bit) over its segments at each step, ``D [G, T]``,
+    and the signed offset there, ``Sd [G, T]``: that distance, positive where the point lies
+    left of the nearest segment (of several equally near, the largest such value), only for
+    the groups ``side_of`` marks (zeros elsewhere; None: none). Pair ``r`` is the points
+    ``px, py [take[r]]`` against segment ``sa[r] -> sb[r]``; groups start at ``gstart`` and
+    hold ``gsize >= 1`` pairs.
+
+    Computed a block of whole groups at a time (about ``_GROUP_ROWS`` pairs): on densely
+    sampled real maps the pairs' distances would take hundreds of megabytes for a chunk
+    (WOMD: 1.04 million pairs of 91 steps for 160 scenes), the blocks stay in cache."""
+    G, T = len(gstart), px.shape[1]
+    dt = np.result_type(px, sa)
+    D = np.empty((G, T), dt)
+    Sd = np.zeros((G, T), dt)
+    gend = gstart + gsize
+    neg = -np.asarray(fill, dt)
+    g0 = 0
+    while g0 < G:
+        r0 = int(gstart[g0])
+        g1 = max(g0 + 1, int(np.searchsorted(gend, r0 + _GROUP_ROWS, side="right")))
+        r1 = int(gend[g1 - 1])
+        a, b, tk = sa[r0:r1], sb[r0:r1], take[r0:r1]
+        d = _point_dist_rows(px, py, a[:, 0], a[:, 1], b[:, 0], b[:, 1], rows=r1 - r0,
+                             take=tk, valid=valid, fill=fill)
+        st, sz = gstart[g0:g1] - r0, gsize[g0:g1]
+        # many small groups (short lanes): a pass per rank; few long ones: reduceat
+        D[g0:g1] = _seg_min(d, st, sz) if sz.max() <= 4 else np.minimum.reduceat(d, st, axis=0)
+        sg = None if side_of is None else np.nonzero(side_of[g0:g1])[0]
+        if sg is not None and len(sg):
+            gs = sz[sg]
+            pr = (np.repeat(st[sg], gs) + np.arange(int(gs.sum()))
+                  - np.repeat(np.cumsum(gs) - gs, gs))  # the rows of those groups
+            ex = b[pr, 0][:, None] - a[pr, 0][:, None]
+            ey = b[pr, 1][:, None] - a[pr, 1][:, None]
+            qx = px[tk[pr]] - a[pr, 0][:, None]
+            qy = py[tk[pr]] - a[pr, 1][:, None]
+            side = ex * qy - ey * qx
+            dp = d[pr]
+            ismin = dp <= np.repeat(D[g0 + sg], gs, axis=0)
+            Sd[g0 + sg] = np.maximum.reduceat(np.where(ismin, np.sign(side) * dp, neg),
+                                              np.cumsum(gs) - gs, axis=0)
+        g0 = g1
+    return D, Sd
+
+
 # ============================================================================ lanes
 def _lanes(ch: _Chunk, cfg: SyntheticConfig, elig: np.ndarray, heading: np.ndarray):
     """Lane labels ``[N, T - t0]`` (from t = 0), nearest lane ids and lane columns, or None."""
@@ -1198,33 +1251,18 @@ def _lanes(ch: _Chunk, cfg: SyntheticConfig, elig: np.ndarray, heading: np.ndarr
     Px = np.where(V, P[..., 0], 0)
     Py = np.where(V, P[..., 1], 0)
     sar, sbr = sa[ri], sb[ri]
-    dd = _point_dist_rows(Px, Py, sar[:, 0], sar[:, 1], sbr[:, 0], sbr[:, 1], take=li,
-                          valid=V, fill=big)
-    # reduce over the segments of each (agent, lane); pairs are sorted by agent, then segment
+    # the nearest of the segments of each (agent, lane) per step; pairs are sorted by agent,
+    # then segment
     gl = seg_lane[ri]
     newg = np.concatenate([[True], (li[1:] != li[:-1]) | (gl[1:] != gl[:-1])])
     gstart = np.nonzero(newg)[0]
-    gsize = np.diff(np.append(gstart, len(dd)))
-    D = _seg_min(dd, gstart, gsize)
+    gsize = np.diff(np.append(gstart, len(li)))
+    # and, on maps without neighbour links (a group's segments are of one lane, hence of
+    # one scene), the signed offset (left positive) at the nearest segment
+    D, Sd = _group_min_dist(Px, Py, sar, sbr, li, V, big, gstart, gsize,
+                            side_of=~links[seg_scene[ri[gstart]]])
     df, _ = _point_seg(pf[li, 0], pf[li, 1], sar[:, 0], sar[:, 1], sbr[:, 0], sbr[:, 1], False)
     Dfirst = np.minimum.reduceat(df, gstart)
-    # signed offset (left positive) at the nearest segment: only maps without neighbour
-    # links use it (a group's segments are of one lane, hence of one scene)
-    Sd = np.zeros_like(D)
-    gnol = np.nonzero(~links[seg_scene[ri[gstart]]])[0]
-    if len(gnol):
-        gs = gsize[gnol]
-        pr = (np.repeat(gstart[gnol], gs) + np.arange(int(gs.sum()))
-              - np.repeat(np.cumsum(gs) - gs, gs))
-        ex = sbr[pr, 0][:, None] - sar[pr, 0][:, None]
-        ey = sbr[pr, 1][:, None] - sar[pr, 1][:, None]
-        qx = Px[li[pr]] - sar[pr, 0][:, None]
-        qy = Py[li[pr]] - sar[pr, 1][:, None]
-        side = ex * qy - ey * qx
-        ddp = dd[pr]
-        ismin = ddp <= np.repeat(D[gnol], gsize[gnol], axis=0)
-        Sd[gnol] = np.maximum.reduceat(np.where(ismin, np.sign(side) * ddp, -big),
-                                       np.cumsum(gsize[gnol]) - gsize[gnol], axis=0)
     g_agent = li[gstart]
     g_lane = gl[gstart]
     # per agent-step nearest distance; keep only lanes that are ever in the closest set
