@@ -98,26 +98,41 @@ def real_figures(quick: bool, workers: int) -> dict[str, float]:
 
 
 #: run in a fresh interpreter: the peak resident memory (KiB) that describe() of one chunk
-#: of 512 real scenes adds to what reading them took
+#: of 512 real scenes adds to what the process held before. Linux: the peak (VmHWM) reset
+#: just before (clear_refs 5); getrusage's ru_maxrss would carry the forking process's
+#: peak over exec
 _PEAK = """
-import resource, sys
+import sys
+sys.path.insert(0, sys.argv[3])  # the nlcap that the bench runs
 from pathlib import Path
 from nlcap.annotation import synthetic as syn
 from nlcap.sources import get_reader
 scenes = list(get_reader(sys.argv[1]).scenes(Path(sys.argv[2]) / sys.argv[1]))
 chunk = (scenes * -(-512 // len(scenes)))[:512]
-before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+def status(key):
+    with open("/proc/self/status") as f:
+        return int(next(x for x in f if x.startswith(key + ":")).split()[1])
+with open("/proc/self/clear_refs", "w") as f:
+    f.write("5")
+before = status("VmRSS")
 syn.describe(chunk)
-print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - before)
+print(status("VmHWM") - before)
 """
 
 
 def chunk_peak_mb(source: str) -> float:
-    """Peak memory (MiB) added by labelling a 512-scene chunk of ``source``'s sample."""
+    """Peak memory (MiB) added by labelling a 512-scene chunk of ``source``'s sample (Linux:
+    -1 where ``/proc/self/clear_refs`` is not there)."""
     import subprocess
 
-    r = subprocess.run([sys.executable, "-c", _PEAK, source, str(REAL)], capture_output=True,
-                       text=True, check=True)
+    if not Path("/proc/self/clear_refs").exists():
+        return -1.0
+
+    import nlcap
+
+    here = str(Path(nlcap.__file__).resolve().parents[1])
+    r = subprocess.run([sys.executable, "-c", _PEAK, source, str(REAL), here],
+                       capture_output=True, text=True, check=True)
     return round(int(r.stdout.split()[-1]) / 1024, 1)
 
 
