@@ -21,7 +21,9 @@ run long enough). Figures, in trajectories (agents) per second:
 ``annotate_dataset_trajectories_per_s``  what ``nlcap annotate`` does: read the scenes from
                                         the Arrow dataset and label them, one process
 ``annotate_dataset_trajectories_per_s_workers``  the same with ``workers`` forked processes
-                                        that each read and label batches of rows
+                                        that each read and label batches of rows (they fork
+                                        only where each gets ``_DS_SHARE_AGENTS``
+                                        trajectories: with --quick's 300 scenes, one process)
 ``annotate_real_<source>_trajectories_per_s``  (where ``../shared/data/real`` is present) the
                                         same labelling on real scenes with their maps: the
                                         samples of Argoverse 2 (1 scenario, 58 tracks, 71
@@ -132,7 +134,9 @@ def chunk_peak_mb(source: str) -> float:
 
     here = str(Path(nlcap.__file__).resolve().parents[1])
     r = subprocess.run([sys.executable, "-c", _PEAK, source, str(REAL), here],
-                       capture_output=True, text=True, check=True)
+                       capture_output=True, text=True)
+    if r.returncode:
+        raise RuntimeError(f"the peak-memory child for {source} failed:\n{r.stderr[-2000:]}")
     return round(int(r.stdout.split()[-1]) / 1024, 1)
 
 

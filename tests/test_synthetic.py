@@ -324,7 +324,7 @@ def test_window_samples_hold_first_and_last_observed_steps():
     valid[0, :7] = False  # first valid step 7 (not sampled: columns hold 6 and 8)
     valid[0, 31:] = False  # last valid step 30 (sampled)
     valid[1, 41:] = False  # last valid step 40; first 0
-    valid[1, 21] = False  # a gap inside the track is left as it is
+    valid[1, 20] = False  # a gap inside the track, at a sampled step, is left as it is
     sc = make_scene([p, p + 1.0, p + 2.0], valid=valid)
     ch = syn._Chunk([sc], SyntheticConfig())
     idx = np.append(np.arange(0, T, 4), T - 1)  # steps 0, 4, ..., 48, 49
@@ -336,8 +336,8 @@ def test_window_samples_hold_first_and_last_observed_steps():
     assert Tm[0, col[32]] == 30 and V[0, col[32]] and np.allclose(P[0, col[32]], ch.pos[0, 30])
     assert not V[0, col[0]] and not V[0, col[36]]
     assert V[0, col[8]] and Tm[0, col[8]] == 8  # valid samples stay
-    # agent 1: step 40 is sampled (no change); the gap at 21 is not a column
-    assert (Tm[1] == idx).all() and (V[1] == valid[1, idx]).all()
+    # agent 1: step 40 is sampled (no change); the gap at 20 stays a gap
+    assert (Tm[1] == idx).all() and (V[1] == valid[1, idx]).all() and not V[1, col[20]]
 
 
 def test_yield_beyond_the_window_through_a_junction_lane():
@@ -920,6 +920,9 @@ def test_annotate_dataset_forks_only_for_shares_worth_it(sim_dataset, monkeypatc
     want = syn.annotate_dataset(ds, seed=3).descriptions
     assert syn.annotate_dataset(ds, seed=3, workers=2).descriptions == want
     assert pools == []  # too few trajectories: one process
+    monkeypatch.setattr(syn, "_DS_SHARE_AGENTS", n // 2 + 1)  # not two whole shares
+    assert syn.annotate_dataset(ds, seed=3, workers=3).descriptions == want
+    assert pools == []
     monkeypatch.setattr(syn, "_DS_SHARE_AGENTS", n // 2)  # two shares' worth
     assert syn.annotate_dataset(ds, seed=3, workers=3).descriptions == want
     assert pools == [2]  # 3 asked for, 2 started

@@ -490,7 +490,8 @@ _DS_SHARE_AGENTS = 1024
 
 
 def _dataset_agents(ds) -> int | None:
-    """Trajectories in a dataset (its ``n_agents`` column), or None where it has none."""
+    """Trajectories in a dataset (its ``n_agents`` column), or None for an object without
+    columns (a :class:`nlcap.data.SceneDataset` always has that one)."""
     column = getattr(ds, "column", None)
     if column is None:
         return None
@@ -508,8 +509,9 @@ def annotate_dataset(ds, config: SyntheticConfig | None = None, seed: int = 0,
     memory-mapped table and label them, so reading is parallel too (for ``nlcap annotate``
     it takes longer than labelling); only as many as get ``_DS_SHARE_AGENTS`` trajectories
     each (by the dataset's ``n_agents`` column, where it has one), else it all runs here.
-    The result does not depend on ``workers`` or ``batch``. ``progress(done_scenes)`` is called after each batch. A scene that cannot be
-    read raises the dataset's error (it names the dataset, the row and the scene)."""
+    The result does not depend on ``workers`` or ``batch``. ``progress(done_scenes)`` is
+    called after each batch. A scene that cannot be read raises the dataset's error (it
+    names the dataset, the row and the scene)."""
     global _DS_STATE
     cfg = config or SyntheticConfig()
     if batch < 1:
