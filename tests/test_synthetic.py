@@ -322,7 +322,7 @@ def test_window_samples_hold_first_and_last_observed_steps():
     valid = np.ones((3, T), bool)
     valid[2] = False  # never observed: no column
     valid[0, :7] = False  # first valid step 7 (not sampled: columns hold 6 and 8)
-    valid[0, 31:] = False  # last valid step 30 (sampled)
+    valid[0, 31:] = False  # last valid step 30 (not sampled either: columns hold 28 and 32)
     valid[1, 41:] = False  # last valid step 40; first 0
     valid[1, 20] = False  # a gap inside the track, at a sampled step, is left as it is
     sc = make_scene([p, p + 1.0, p + 2.0], valid=valid)

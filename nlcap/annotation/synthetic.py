@@ -524,7 +524,7 @@ def annotate_dataset(ds, config: SyntheticConfig | None = None, seed: int = 0,
         agents = _dataset_agents(ds)
         if agents is not None:
             w = max(1, min(w, agents // _DS_SHARE_AGENTS))
-    if w > 1 and n > 1:  # equal batches, a whole number per worker (however small the set)
+    if w > 1 and n > 1:  # equal batches, a whole number per worker
         k = -(-n // batch)
         batch = -(-n // (-(-k // w) * w))
     ranges = [(k, min(n, k + batch)) for k in range(0, n, batch)]
