@@ -165,7 +165,7 @@ def _ddp_rank(per_rank: int, reps: int, trainer_defaults: bool = False) -> None:
     from nlcap.model import NlcapModel
     from nlcap.train import _dist, _GenStep
 
-    rank, world = _dist()  # the trainer's own initialisation (gloo on CPU)
+    rank, world, _ = _dist()  # the trainer's own initialisation (gloo on CPU)
     import torch.distributed as dist
 
     vocab, cfg, batch = _bench_batch(per_rank * world, rank * per_rank, (rank + 1) * per_rank)

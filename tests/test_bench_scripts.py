@@ -78,3 +78,11 @@ def test_filters_reads_the_first_scenes_of_a_dataset_with_settings(sim_dataset, 
     assert outs[1]["info"]["agents_without_map"] == outs[1]["info"]["agents_evaluated"] > 0
     with pytest.raises(ValueError, match="use_lanes must be true or false"):
         mod.main(["--data", str(sim_dataset), "--json", "--config", '{"use_lanes": "no"}'])
+
+
+def test_speed_model_ddp_bench_runs_two_ranks():
+    """The DDP training figure starts two ranks through the trainer's own set-up and reads
+    rank 0's timing (it broke once when ``nlcap.train._dist`` gained a third value)."""
+    mod = load_bench("speed_model")
+    per_s, per_cpu_s = mod.train_ddp(1, 1, world=2, trainer_defaults=True)
+    assert per_s > 0 and per_cpu_s > 0
