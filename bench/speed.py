@@ -28,7 +28,8 @@ def load(name: str):
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--quick", action="store_true", help="small sizes (under 2 minutes)")
+    ap.add_argument("--quick", action="store_true",
+                    help="small sizes (3.4 minutes on the project's 2-core machine, 2026-12-21)")
     ap.add_argument("--json", action="store_true", help="print one flat JSON object")
     ap.add_argument("--only", default="", help="comma-separated areas (default: all)")
     a = ap.parse_args(argv)
