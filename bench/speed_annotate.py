@@ -32,7 +32,12 @@ run long enough). Figures, in trajectories (agents) per second:
                                         repeated to at least 160 scenes; one process /
                                         ``_workers``. Few real scenes, repeated: read them as
                                         the cost of these map and scene sizes, not as a
-                                        dataset's figure
+                                        dataset's figure. Also the paper's own dataset,
+                                        Argoverse 1 (5 s sequences of 50 steps): the 14 of
+                                        its 20 sample sequences that step 0.1 s (the reader
+                                        refuses the other 6), 404 tracks, repeated to 700
+                                        sequences (20,200 tracks); the sample has no maps,
+                                        so no lane tokens
 ``annotate_real_<source>_peak_mb``      (where the samples are present) the peak resident
                                         memory, in MiB, that labelling one chunk of 512 such
                                         scenes (the sample repeated) adds, in a fresh process
@@ -73,20 +78,40 @@ def _cpu_all() -> float:
 REAL = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "real"
 
 
+def _real_scenes(source: str, root: Path) -> list:
+    """The sample's scenes, as the reader's defaults give them. Argoverse 1's sample has 6
+    sequences that the reader refuses (their steps are not 0.1 s): they are left out here,
+    and the count is checked so that a change to the reader shows."""
+    from nlcap.sources import get_reader
+
+    if source != "argoverse1":
+        return list(get_reader(source).scenes(root / source))
+    results = list(get_reader(source).results(root / source))
+    bad = [r.item for r in results if r.skipped]
+    if len(bad) != 6:
+        raise RuntimeError(f"expected the reader to refuse 6 Argoverse 1 sample sequences, "
+                           f"it refused {len(bad)}: {bad}")
+    return [s for r in results for s in r.scenes]
+
+
 def real_figures(quick: bool, workers: int) -> dict[str, float]:
     """Labelling speed on the real samples with maps (none where the folder is absent)."""
     from nlcap.annotation import synthetic as syn
-    from nlcap.sources import get_reader
 
     out: dict[str, float] = {}
     if not REAL.is_dir():
         return out
     cfg = syn.SyntheticConfig()
-    for source in ("argoverse2", "womd", "scenarionet"):
+    for source in ("argoverse1", "argoverse2", "womd", "scenarionet"):
         if not (REAL / source).is_dir():
             continue
-        scenes = list(get_reader(source).scenes(REAL / source))
-        batch = scenes * -(-160 // len(scenes))
+        scenes = _real_scenes(source, REAL)
+        # at least 160 scenes; Argoverse 1's small map-less scenes at least 20,000 tracks,
+        # so that a timed run is long enough to fork for
+        k = -(-160 // len(scenes))
+        if source == "argoverse1":
+            k = max(k, -(-20_000 // sum(s.n_agents for s in scenes)))
+        batch = scenes * k
         agents = sum(s.n_agents for s in batch)
         syn.describe(scenes, cfg)  # warm up
         reps = 2 if quick else 3
@@ -108,8 +133,9 @@ import sys
 sys.path.insert(0, sys.argv[3])  # the nlcap that the bench runs
 from pathlib import Path
 from nlcap.annotation import synthetic as syn
-from nlcap.sources import get_reader
-scenes = list(get_reader(sys.argv[1]).scenes(Path(sys.argv[2]) / sys.argv[1]))
+sys.path.insert(0, sys.argv[4])  # this bench's folder
+from speed_annotate import _real_scenes
+scenes = _real_scenes(sys.argv[1], Path(sys.argv[2]))
 chunk = (scenes * -(-512 // len(scenes)))[:512]
 def status(key):
     with open("/proc/self/status") as f:
@@ -133,7 +159,8 @@ def chunk_peak_mb(source: str) -> float:
     import nlcap
 
     here = str(Path(nlcap.__file__).resolve().parents[1])
-    r = subprocess.run([sys.executable, "-c", _PEAK, source, str(REAL), here],
+    r = subprocess.run([sys.executable, "-c", _PEAK, source, str(REAL), here,
+                        str(Path(__file__).resolve().parent)],
                        capture_output=True, text=True)
     if r.returncode:
         raise RuntimeError(f"the peak-memory child for {source} failed:\n{r.stderr[-2000:]}")
