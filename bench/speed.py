@@ -3,8 +3,10 @@
 Each area of nlcap contributes a module ``bench/speed_<area>.py`` with a function
 ``run(quick: bool) -> dict[str, float]``; this script runs them all (or those named with
 --only) and prints their figures side by side. Not a timed test: run it on a quiet machine.
+Like the ``nlcap`` command, it first raises glibc's malloc thresholds (:mod:`nlcap.alloc`);
+``--malloc default`` leaves the C library's own.
 
-    python bench/speed.py [--quick] [--json] [--only sumo,annotate]
+    python bench/speed.py [--quick] [--json] [--only sumo,annotate] [--malloc default]
 """
 
 from __future__ import annotations
@@ -32,7 +34,18 @@ def main(argv=None) -> int:
                     help="small sizes (3.4 minutes on the project's 2-core machine, 2026-12-21)")
     ap.add_argument("--json", action="store_true", help="print one flat JSON object")
     ap.add_argument("--only", default="", help="comma-separated areas (default: all)")
+    ap.add_argument("--malloc", choices=["nlcap", "default"], default="nlcap",
+                    help="nlcap: glibc's thresholds as the nlcap command sets them "
+                         "(nlcap.alloc); default: the C library's own")
     a = ap.parse_args(argv)
+    if a.malloc == "nlcap":
+        from nlcap.alloc import keep_freed_memory
+
+        tuned = keep_freed_memory()
+    else:
+        tuned = False
+    print(f"[malloc thresholds: {'nlcap.alloc' if tuned else 'the C library default'}]",
+          file=sys.stderr)
     areas = sorted(p.stem[len("speed_"):] for p in HERE.glob("speed_*.py"))
     if a.only:
         want = a.only.split(",")

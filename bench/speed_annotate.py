@@ -133,6 +133,9 @@ import sys
 sys.path.insert(0, sys.argv[3])  # the nlcap that the bench runs
 from pathlib import Path
 from nlcap.annotation import synthetic as syn
+if sys.argv[5] == "1":  # the parent's malloc thresholds (nlcap.alloc), which exec resets
+    from nlcap.alloc import keep_freed_memory
+    keep_freed_memory()
 sys.path.insert(0, sys.argv[4])  # this bench's folder
 from speed_annotate import _real_scenes
 scenes = _real_scenes(sys.argv[1], Path(sys.argv[2]))
@@ -159,8 +162,10 @@ def chunk_peak_mb(source: str) -> float:
     import nlcap
 
     here = str(Path(nlcap.__file__).resolve().parents[1])
+    from nlcap.alloc import is_tuned
+
     r = subprocess.run([sys.executable, "-c", _PEAK, source, str(REAL), here,
-                        str(Path(__file__).resolve().parent)],
+                        str(Path(__file__).resolve().parent), "1" if is_tuned() else "0"],
                        capture_output=True, text=True)
     if r.returncode:
         raise RuntimeError(f"the peak-memory child for {source} failed:\n{r.stderr[-2000:]}")

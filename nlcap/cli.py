@@ -73,6 +73,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     _set_threads(args.threads)
+    from .alloc import keep_freed_memory
+
+    keep_freed_memory()  # freed arrays reused, not faulted in again (NLCAP_MALLOC=default: off)
     if not getattr(args, "func", None):
         parser.print_help()
         return 2

@@ -93,3 +93,13 @@ def test_recall_ceiling_scores_an_oracle():
     out = json.loads(_run("recall_ceiling.py", "--scenes", "40", "--draws", "6", "--json"))
     for key in ("single", "best_of_6", "any_word"):
         assert 0 < out[key] <= 1, out
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="glibc's malloc settings")
+def test_malloc_ab_runs_both_settings():
+    res = json.loads(_run("malloc_ab.py", "--quick", "--rounds", "1", "--json"))
+    assert set(res) == {"default", "nlcap"} and all(len(v) == 1 for v in res.values())
+    for rounds in res.values():
+        assert {"sumo", "sumo_nomap", "sumo_2_workers", "peak_mib"} <= set(rounds[0])
+        assert all(v > 0 for v in rounds[0].values())
