@@ -1,6 +1,6 @@
 """The labeller with glibc's own malloc thresholds against nlcap's (nlcap.alloc), side by side.
 
-    python bench/malloc_ab.py [--rounds 3] [--quick] [--json]
+    python bench/malloc_ab.py [--rounds N] [--quick] [--json]
 
 The setting is process-wide and cannot be undone (glibc's dynamic threshold is gone once
 set), so each measurement runs in a fresh process: ``default`` and ``nlcap`` alternate for
@@ -31,9 +31,9 @@ CHILD = r"""
 import json, sys, time
 sys.path.insert(0, sys.argv[2])  # the nlcap this bench runs
 sys.path.insert(0, sys.argv[3])  # bench/
-if sys.argv[1] == "nlcap":
-    from nlcap.alloc import keep_freed_memory
-    assert keep_freed_memory(), "nlcap.alloc could not set the thresholds here"
+from nlcap import alloc
+if sys.argv[1] == "nlcap" and not alloc.keep_freed_memory():
+    sys.exit("nlcap.alloc could not set the thresholds here (not glibc, or it refused them)")
 from nlcap.annotation import synthetic as syn
 from nlcap.data import load_scenes
 import speed_annotate as sa
@@ -59,17 +59,19 @@ for name, scenes, cfg, w in cases:
     out[name] = round(n / best)
 with open("/proc/self/status") as f:
     out["peak_mib"] = round(int(next(x for x in f if x.startswith("VmHWM:")).split()[1]) / 1024)
+out["tuned"] = alloc.is_tuned()
 print(json.dumps(out))
 """
 
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--rounds", type=int, default=3, help="alternated rounds (default 3)")
+    ap.add_argument("--rounds", type=int, default=None,
+                    help="alternated rounds (default 3; 2 with --quick)")
     ap.add_argument("--quick", action="store_true", help="300 SUMO scenes, 2 rounds")
     ap.add_argument("--json", action="store_true", help="print every round as JSON")
     a = ap.parse_args(argv)
-    rounds = 2 if a.quick and a.rounds == 3 else a.rounds
+    rounds = a.rounds if a.rounds is not None else (2 if a.quick else 3)
     if rounds < 1:
         ap.error("--rounds must be at least 1")
     if not sys.platform.startswith("linux"):
@@ -90,12 +92,16 @@ def main(argv=None) -> int:
                                    capture_output=True, text=True, env=env)
                 if p.returncode:
                     raise RuntimeError(f"the {mode} child failed:\n{p.stderr[-3000:]}")
-                res[mode].append(json.loads(p.stdout.strip().splitlines()[-1]))
+                got = json.loads(p.stdout.strip().splitlines()[-1])
+                if got.pop("tuned") != (mode == "nlcap"):
+                    raise RuntimeError(f"the {mode} child ran with the other setting")
+                res[mode].append(got)
                 print(f"[round {r + 1}, {mode}: {res[mode][-1]}]", file=sys.stderr)
     if a.json:
         print(json.dumps(res, indent=1))
         return 0
     print(f"{'case':22s} {'default':>17s} {'nlcap.alloc':>17s} {'median ratio':>13s}")
+    # the median of an even number of rounds is the upper one of the middle two
     for k in res["default"][0]:
         d = sorted(x[k] for x in res["default"])
         t = sorted(x[k] for x in res["nlcap"])

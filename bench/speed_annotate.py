@@ -95,7 +95,8 @@ def _real_scenes(source: str, root: Path) -> list:
 
 
 def real_figures(quick: bool, workers: int) -> dict[str, float]:
-    """Labelling speed on the real samples with maps (none where the folder is absent)."""
+    """Labelling speed on the real samples, with their maps where they have them (none
+    where the folder is absent)."""
     from nlcap.annotation import synthetic as syn
 
     out: dict[str, float] = {}

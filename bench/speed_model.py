@@ -210,13 +210,21 @@ def train_ddp(per_rank: int, reps: int, world: int = 2, trainer_defaults: bool =
                MASTER_PORT=str(port), WORLD_SIZE=str(world), LOCAL_WORLD_SIZE=str(world))
     root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
     env["PYTHONPATH"] = os.pathsep.join([root, env.get("PYTHONPATH", "")]).rstrip(os.pathsep)
+    from nlcap.alloc import is_tuned
+
+    flags = (["--trainer-defaults"] if trainer_defaults else []) + \
+        (["--malloc-tuned"] if is_tuned() else [])
     procs = [subprocess.Popen([sys.executable, os.path.abspath(__file__), "--ddp-rank",
-                               str(per_rank), str(reps)] + (["--trainer-defaults"]
-                                                            if trainer_defaults else []),
+                               str(per_rank), str(reps)] + flags,
                               env=dict(env, RANK=str(r), LOCAL_RANK=str(r)),
                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
              for r in range(world)]
-    outs = [p.communicate() for p in procs]
+    try:  # a rank that dies after joining would leave the other waiting in gloo for 30 min
+        outs = [p.communicate(timeout=900) for p in procs]
+    except subprocess.TimeoutExpired:
+        for p in procs:
+            p.kill()
+        raise RuntimeError("DDP bench ranks did not finish within 900 s") from None
     for r, (p, (_, err)) in enumerate(zip(procs, outs)):
         if p.returncode != 0:
             raise RuntimeError(f"DDP bench rank {r} failed ({p.returncode}): {err.strip()[-2000:]}")
@@ -359,6 +367,10 @@ if __name__ == "__main__":
     import sys
 
     if sys.argv[1:2] == ["--ddp-rank"]:
+        if "--malloc-tuned" in sys.argv:  # the parent's thresholds (nlcap.alloc): exec resets
+            from nlcap.alloc import keep_freed_memory
+
+            keep_freed_memory()
         _ddp_rank(int(sys.argv[2]), int(sys.argv[3]), "--trainer-defaults" in sys.argv)
     else:
         print(json.dumps(run("--quick" in sys.argv), indent=1, sort_keys=True))

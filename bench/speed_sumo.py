@@ -15,7 +15,12 @@ from pathlib import Path
 def _run(scenes: int, workers: int, out: Path) -> tuple[float, float]:
     # peak RSS from /proc/self/status VmHWM: getrusage's ru_maxrss survives exec and would
     # report the parent benchmark's peak instead
+    from nlcap.alloc import is_tuned
+
     code = (
+        # the parent's malloc thresholds (nlcap.alloc), which exec resets
+        ("from nlcap.alloc import keep_freed_memory; keep_freed_memory()\n"
+         if is_tuned() else "") +
         "import re, time\n"
         "from nlcap.sources.sumo import SimConfig, simulate_dataset\n"
         "t = time.perf_counter()\n"

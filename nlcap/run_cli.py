@@ -187,6 +187,9 @@ def _table_row(name: str, cfg_dict: dict, data: str, seed: int, threads: int | N
     from .train import TrainConfig, train
 
     _set_threads(threads)
+    from .alloc import keep_freed_memory
+
+    keep_freed_memory()  # as the nlcap command does (a spawned worker does not inherit it)
     _quiet_transformers()
     cfg = TrainConfig(**cfg_dict)
     out = Path(cfg.out)

@@ -724,6 +724,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     from .run_cli import add_train_args
 
     _set_threads(None)
+    from .alloc import keep_freed_memory
+
+    keep_freed_memory()  # as the nlcap command does (NLCAP_MALLOC=default: off)
     p = argparse.ArgumentParser(prog="nlcap.train", description="Train an nlcap model.")
     add_train_args(p)
     a = p.parse_args(argv)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import numpy as np
@@ -11,6 +12,11 @@ import torch
 # One torch thread: on a shared 2-core machine, OpenMP threads spinning against each other
 # make small models many times slower (measured in bench/speed_model.py).
 torch.set_num_threads(1)
+
+# Tests that call nlcap.cli.main in process would otherwise set glibc's malloc thresholds
+# (nlcap.alloc) for the rest of the session, from whichever test runs first; the tests of
+# that setting run their checks in fresh interpreters, with this variable removed.
+os.environ.setdefault("NLCAP_MALLOC", "default")
 
 REAL = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "real"
 
