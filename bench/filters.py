@@ -110,14 +110,14 @@ def _speed_ref(scene, cfg: syn.SyntheticConfig):
     sp = np.linalg.norm(scene.velocity, axis=-1).astype(np.float64)
     ok = scene.valid
     t0, dt = scene.n_past - 1, scene.dt
-    classes = syn._speed_classes(sp.astype(np.float32), ok, cfg)
+    classes = syn.ops._speed_classes(sp.astype(np.float32), ok, cfg)
     acc = np.zeros_like(sp)
     acc[:, :-1] = np.diff(sp, axis=1) / dt
     acc[:, -1] = acc[:, -2]
     aok = ok.copy()
     aok[:, :-1] &= ok[:, 1:]
     edge = syn.window_steps(cfg.edge_window, dt) if cfg.edge_window > 0 else None
-    acc_lab = syn._window_label(acc, aok, syn.window_steps(cfg.accel_window, dt), cfg.accel,
+    acc_lab = syn.ops._window_label(acc, aok, syn.window_steps(cfg.accel_window, dt), cfg.accel,
                                 cfg.accel_std, syn.TOK["SpeedUp"], syn.TOK["SlowDown"], edge)
     out = []
     for a in range(scene.n_agents):

@@ -5,12 +5,12 @@
 Labels the first n SUMO scenes (simulated once, not timed) and, where
 ``../shared/data/real`` is present, the WOMD and ScenarioNet samples repeated k times, in
 one process and with 2 workers forced to fork whatever the size
-(``synthetic._SHARE_AGENTS = 1``); best of a few runs each, wall clock. The ratio (one
+(``synthetic.api._SHARE_AGENTS = 1``); best of a few runs each, wall clock. The ratio (one
 process's time over the workers') shows from how many trajectories a pool pays for itself,
 which is what ``_SHARE_AGENTS`` is set from. With ``--dataset`` the same for
 ``annotate_dataset`` (what ``nlcap annotate --workers 2`` runs: the workers read their rows
 from the Arrow dataset too) on datasets of those scenes written once (not timed), forced
-with ``synthetic._DS_SHARE_AGENTS = 1``: what ``_DS_SHARE_AGENTS`` is set from. Not a
+with ``synthetic.api._DS_SHARE_AGENTS = 1``: what ``_DS_SHARE_AGENTS`` is set from. Not a
 timed test: run it on a quiet machine.
 """
 
@@ -53,8 +53,8 @@ def main(argv=None) -> int:
             cases += [(f"{source}, {k * len(scenes)} scenes", scenes * k) for k in ks]
     reps = 3 if a.quick else 5
     name_ = "_DS_SHARE_AGENTS" if a.dataset else "_SHARE_AGENTS"
-    keep = getattr(syn, name_)
-    setattr(syn, name_, 1)  # fork at any size
+    keep = getattr(syn.api, name_)
+    setattr(syn.api, name_, 1)  # fork at any size
     rows = []
     try:
         with tempfile.TemporaryDirectory() as tmp:
@@ -74,7 +74,7 @@ def main(argv=None) -> int:
                              "one_process_ms": round(t1 * 1e3, 1),
                              "two_workers_ms": round(t2 * 1e3, 1), "ratio": round(t1 / t2, 2)})
     finally:
-        setattr(syn, name_, keep)
+        setattr(syn.api, name_, keep)
     if a.json:
         print(json.dumps(rows, indent=1))
     else:

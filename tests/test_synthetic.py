@@ -229,7 +229,7 @@ def test_lane_graph_resolves_ids_within_the_lanes_own_scene():
     scenes = [s0, s1]
     nl = np.array([3, 1])
     lanes = list(itertools.chain.from_iterable(s.lanes for s in scenes))
-    g = syn._LaneGraph(scenes, lanes, np.repeat(np.arange(2), nl), nl)
+    g = syn.lanes._LaneGraph(scenes, lanes, np.repeat(np.arange(2), nl), nl)
     succ = g.links("successors", np.arange(4))
     assert succ[0][succ[0] >= 0].tolist() == [2, 0]  # "b" -> last "b"; "zz" unknown
     assert (succ[2] < 0).all()  # "c" lives in the other scene
@@ -326,9 +326,9 @@ def test_window_samples_hold_first_and_last_observed_steps():
     valid[1, 41:] = False  # last valid step 40; first 0
     valid[1, 20] = False  # a gap inside the track, at a sampled step, is left as it is
     sc = make_scene([p, p + 1.0, p + 2.0], valid=valid)
-    ch = syn._Chunk([sc], SyntheticConfig())
+    ch = syn.chunk._Chunk([sc], SyntheticConfig())
     idx = np.append(np.arange(0, T, 4), T - 1)  # steps 0, 4, ..., 48, 49
-    P, V, Tm = syn._window_samples(ch, idx)
+    P, V, Tm = syn.yielding._window_samples(ch, idx)
     assert not V[2].any() and (Tm[2] == idx).all()
     col = {int(s): c for c, s in enumerate(idx)}
     # agent 0: step 7 sits in the column of step 4, step 30 in that of step 32
@@ -386,15 +386,15 @@ def test_yield_extension_follows_the_lane_running_the_agents_way():
     ann = annotate([sc], return_segments=True)
     assert [(tk, r) for tk, s, e, r in ann.segments[0][0] if tk == "Yield"] == [("Yield", 1)]
     # the start lane itself: I (index 1), not the nearer D (index 3) running the other way
-    ch = syn._Chunk([sc], SyntheticConfig())
-    lane = syn._lanes(ch, SyntheticConfig(), np.ones(2, bool), np.zeros((2, T), np.float32))
-    g = syn._start_lanes(ch, SyntheticConfig(), lane, np.array([0]), np.array([T - 1]),
+    ch = syn.chunk._Chunk([sc], SyntheticConfig())
+    lane = syn.lanes._lanes(ch, SyntheticConfig(), np.ones(2, bool), np.zeros((2, T), np.float32))
+    g = syn.paths._start_lanes(ch, SyntheticConfig(), lane, np.array([0]), np.array([T - 1]),
                          np.zeros((2, T), np.float32))
     assert g.tolist() == [1]
-    g = syn._start_lanes(ch, SyntheticConfig(), lane, np.array([0]), np.array([T - 1]),
+    g = syn.paths._start_lanes(ch, SyntheticConfig(), lane, np.array([0]), np.array([T - 1]),
                          np.full((2, T), 180.0, np.float32))  # heading -x: D
     assert g.tolist() == [3]
-    g = syn._start_lanes(ch, SyntheticConfig(), lane, np.array([0]), np.array([T - 1]),
+    g = syn.paths._start_lanes(ch, SyntheticConfig(), lane, np.array([0]), np.array([T - 1]),
                          np.full((2, T), 90.0, np.float32))  # across both: none
     assert g.tolist() == [-1]
 
@@ -555,7 +555,7 @@ def test_yield_fork_every_in_two_passes_is_one_pass(sim_dataset, monkeypatch):
                                  "SN", "RS")]
     cfg = SyntheticConfig(yield_fork="every")
     got = annotate(scenes, cfg, seed=2, return_segments=True)
-    monkeypatch.setattr(syn, "_YIELD_TWO_PASS", False)
+    monkeypatch.setattr(syn.yielding, "_YIELD_TWO_PASS", False)
     want = annotate(scenes, cfg, seed=2, return_segments=True)
     assert got.segments == want.segments and got.descriptions == want.descriptions
     n = sum(tk == "Yield" for s in got.segments for a in s for tk, *_ in a)
@@ -691,7 +691,7 @@ def test_seeded_determinism_and_batch_independence():
     assert describe(sc, seed=6) != a  # ties broken differently with another seed
     # enough trajectories for a forked share (80 above run in one process)
     big = many_scenes(520, seed=1)
-    assert len(syn._split_by_agents(list(range(520)), [2] * 520, 2)) == 2
+    assert len(syn.api._split_by_agents(list(range(520)), [2] * 520, 2)) == 2
     assert describe(big, seed=5, workers=2) == describe(big, seed=5)
 
 
@@ -700,8 +700,8 @@ def test_worker_shares_split_by_trajectories():
     few big real scenes are shared out as well as many small ones), and forks only where
     each share holds ``_SHARE_AGENTS`` (a pool costs more than labelling fewer); scenes
     of several time bases fork only where two shares are that big."""
-    split = syn._split_by_agents
-    assert syn._SHARE_AGENTS == 512
+    split = syn.api._split_by_agents
+    assert syn.api._SHARE_AGENTS == 512
     assert split([0, 1, 2, 3], [94] * 4, 2) == [[0, 1, 2, 3]]  # 4 nuScenes-sized scenes
     assert split(list(range(8)), [94] * 8, 2) == [list(range(8))]  # 752: still one
     assert split(list(range(12)), [94] * 12, 2) == [list(range(6)), list(range(6, 12))]
@@ -809,7 +809,7 @@ def test_selection_slots_match_select_agents():
         f = int(rng.integers(0, a))
         valid[f, T0] = True
         scenes.append(make_scene(tracks, valid=valid, focal=f, sid=f"sel{k}"))
-    ch = syn._Chunk(scenes, SyntheticConfig())
+    ch = syn.chunk._Chunk(scenes, SyntheticConfig())
     for k, s in enumerate(scenes):
         sel = select_agents(s, 4)
         slots = ch.slot[ch.agent_off[k]: ch.agent_off[k + 1]]
@@ -872,7 +872,7 @@ def test_annotate_dataset_is_annotate_for_any_workers_and_batch(sim_dataset, tmp
     from nlcap.cli import main
     from nlcap.data import load_scenes
 
-    monkeypatch.setattr(syn, "_DS_SHARE_AGENTS", 1)  # fork however small the dataset
+    monkeypatch.setattr(syn.api, "_DS_SHARE_AGENTS", 1)  # fork however small the dataset
     ds = load_scenes(sim_dataset)
     want = annotate(list(ds), seed=3)
     seen = []
@@ -916,17 +916,17 @@ def test_annotate_dataset_forks_only_for_shares_worth_it(sim_dataset, monkeypatc
     monkeypatch.setattr(multiprocessing, "get_context", lambda method=None: Ctx(real(method)))
     ds = load_scenes(sim_dataset)
     n = sum(ds.column("n_agents"))
-    assert syn._dataset_agents(ds) == n and syn._DS_SHARE_AGENTS == 1024 > n
+    assert syn.api._dataset_agents(ds) == n and syn.api._DS_SHARE_AGENTS == 1024 > n
     want = syn.annotate_dataset(ds, seed=3).descriptions
     assert syn.annotate_dataset(ds, seed=3, workers=2).descriptions == want
     assert pools == []  # too few trajectories: one process
-    monkeypatch.setattr(syn, "_DS_SHARE_AGENTS", n // 2 + 1)  # not two whole shares
+    monkeypatch.setattr(syn.api, "_DS_SHARE_AGENTS", n // 2 + 1)  # not two whole shares
     assert syn.annotate_dataset(ds, seed=3, workers=3).descriptions == want
     assert pools == []
-    monkeypatch.setattr(syn, "_DS_SHARE_AGENTS", n // 2)  # two shares' worth
+    monkeypatch.setattr(syn.api, "_DS_SHARE_AGENTS", n // 2)  # two shares' worth
     assert syn.annotate_dataset(ds, seed=3, workers=3).descriptions == want
     assert pools == [2]  # 3 asked for, 2 started
-    monkeypatch.setattr(syn, "_DS_SHARE_AGENTS", 1)
+    monkeypatch.setattr(syn.api, "_DS_SHARE_AGENTS", 1)
     assert syn.annotate_dataset(ds, seed=3, workers=3).descriptions == want
     assert pools == [2, 3]
 
@@ -989,11 +989,11 @@ def test_real_samples(name, sub, capsys, tmp_path):
     from nlcap.data import load_scenes, write_scenes
 
     write_scenes(scenes, tmp_path / "ds")
-    syn._DS_SHARE_AGENTS, keep = 1, syn._DS_SHARE_AGENTS  # fork for these few scenes
+    syn.api._DS_SHARE_AGENTS, keep = 1, syn.api._DS_SHARE_AGENTS  # fork for these few scenes
     try:
         got = syn.annotate_dataset(load_scenes(tmp_path / "ds"), workers=2, batch=2)
     finally:
-        syn._DS_SHARE_AGENTS = keep
+        syn.api._DS_SHARE_AGENTS = keep
     assert got.descriptions == ann.descriptions and got.reasons == ann.reasons
 
 
@@ -1057,7 +1057,7 @@ def test_window_stats_equal_the_plain_gathers():
                     var = np.maximum((c2[:, b] - c2[:, a]) / np.maximum(cnt, 1) - m * m, 0.0)
                     want += [m, np.sqrt(var)]
                     okw &= (cnt == (b - a)[None]) & (cnt >= need[None])
-                got = syn._wmean_std(x, ok, w, edge)
+                got = syn.ops._wmean_std(x, ok, w, edge)
                 for g, ref in zip(got, want + [okw]):
                     assert g.dtype == ref.dtype and np.array_equal(g, ref), (t, w, edge)
 
@@ -1067,7 +1067,7 @@ def test_group_min_dist_is_the_min_over_all_pairs(monkeypatch, block_rows):
     """Distances taken a block of groups at a time (groups larger than a block are a block
     of their own) are, bit for bit, the minima over all pairs' distances, and the signed
     offsets those of the nearest segment, as computed over all pairs at once."""
-    monkeypatch.setattr(syn, "_GROUP_ROWS", block_rows)
+    monkeypatch.setattr(syn.ops, "_GROUP_ROWS", block_rows)
     rng = np.random.default_rng(11)
     n_pts, T = 9, 13
     px = rng.uniform(-20, 20, (n_pts, T)).astype(np.float32)
@@ -1082,9 +1082,9 @@ def test_group_min_dist_is_the_min_over_all_pairs(monkeypatch, block_rows):
     sb[::17] = sa[::17]  # zero-length segments too
     big = np.float32(1e9)
     side_of = rng.random(len(gsize)) > 0.5
-    D, Sd = syn._group_min_dist(px, py, sa, sb, take, valid, big, gstart, gsize,
+    D, Sd = syn.ops._group_min_dist(px, py, sa, sb, take, valid, big, gstart, gsize,
                                 side_of=side_of)
-    dd = syn._point_dist_rows(px, py, sa[:, 0], sa[:, 1], sb[:, 0], sb[:, 1], take=take,
+    dd = syn.ops._point_dist_rows(px, py, sa[:, 0], sa[:, 1], sb[:, 0], sb[:, 1], take=take,
                               valid=valid, fill=big)
     assert np.array_equal(D, np.minimum.reduceat(dd, gstart, axis=0))
     ex, ey = (sb - sa)[:, 0:1], (sb - sa)[:, 1:2]
@@ -1093,7 +1093,7 @@ def test_group_min_dist_is_the_min_over_all_pairs(monkeypatch, block_rows):
                                         np.sign(side) * dd, -big), gstart, axis=0)
     assert np.array_equal(Sd[side_of], want[side_of])
     assert not Sd[~side_of].any() and (Sd[side_of] != 0).any()
-    D2, Sd2 = syn._group_min_dist(px, py, sa, sb, take, valid, big, gstart, gsize)
+    D2, Sd2 = syn.ops._group_min_dist(px, py, sa, sb, take, valid, big, gstart, gsize)
     assert np.array_equal(D2, D) and not Sd2.any()
 
 
@@ -1118,11 +1118,11 @@ def test_candidate_segments_equal_the_all_pairs_box_test():
     c = rng.uniform(-50, 50, (25, 2))
     half = rng.uniform(0, 20, (25, 2))
     abox = (c[:, 0] - half[:, 0], c[:, 0] + half[:, 0], c[:, 1] - half[:, 1], c[:, 1] + half[:, 1])
-    li, ri = syn._cross_groups(agent_scene, seg_scene, n_scenes)
+    li, ri = syn.ops._cross_groups(agent_scene, seg_scene, n_scenes)
     ok = ((sbox[1][ri] >= abox[0][li]) & (sbox[0][ri] <= abox[1][li])
           & (sbox[3][ri] >= abox[2][li]) & (sbox[2][ri] <= abox[3][li]))
     want_l, want_r = li[ok], ri[ok]
-    got_l, got_r = syn._candidate_segments(agent_scene, abox, lane_scene, npts, pts, sbox,
+    got_l, got_r = syn.ops._candidate_segments(agent_scene, abox, lane_scene, npts, pts, sbox,
                                            n_scenes)
     assert len(want_l) > 20  # the boxes do meet
     assert np.array_equal(got_l, want_l) and np.array_equal(got_r, want_r)
