@@ -16,6 +16,8 @@ run long enough). Figures, in trajectories (agents) per second:
                                         faults, smaller chunks in the workers, the pool)
 ``annotate_nomap_trajectories_per_s``   the same scenes without lanes (no lane tokens), 1 core
 ``annotate_nomap_trajectories_per_cpu_s``  the same per CPU second
+``annotate_nomap_trajectories_per_s_workers``  the same without lanes, ``workers`` processes
+                                        (wall): the goal's own setting, 2 cores
 ``annotate_load_scenes_per_s``          reading scenes back from the Arrow dataset (for
                                         scale: most of ``nlcap annotate``'s time)
 ``annotate_dataset_trajectories_per_s``  what ``nlcap annotate`` does: read the scenes from
@@ -190,6 +192,7 @@ def run(quick: bool) -> dict[str, float]:
     tw = _best(lambda: syn.describe(batch, cfg, workers=workers), 3) if workers > 1 else t1
     nomap = [s.replace(lanes=()) for s in batch]
     tn = _best(lambda: syn.describe(nomap, cfg), 3)
+    tnw = _best(lambda: syn.describe(nomap, cfg, workers=workers), 3) if workers > 1 else tn
     c1 = _best(lambda: syn.describe(batch, cfg), 3, time.process_time)
     cw = _best(lambda: syn.describe(batch, cfg, workers=workers), 3, _cpu_all) \
         if workers > 1 else c1
@@ -210,6 +213,7 @@ def run(quick: bool) -> dict[str, float]:
         "annotate_workers_trajectories_per_cpu_s": round(agents / cw, 1),
         "annotate_nomap_trajectories_per_s": round(agents / tn, 1),
         "annotate_nomap_trajectories_per_cpu_s": round(agents / cn, 1),
+        "annotate_nomap_trajectories_per_s_workers": round(agents / tnw, 1),
         "annotate_load_scenes_per_s": round(len(scenes) / tl, 1),
         "annotate_dataset_trajectories_per_s": round(tdn / td1, 1),
         "annotate_dataset_trajectories_per_s_workers": round(tdn / tdw, 1),
