@@ -100,11 +100,13 @@ module         holds
 ``config``     token codes, word families, :class:`SyntheticConfig` (every threshold, in SI units)
 ``api``        :func:`describe`, :func:`annotate`, :func:`annotate_dataset` (forked workers),
                :class:`Annotation`, :func:`description_stats`, :func:`description_ids`
-``chunk``      a chunk of scenes as flat per-agent arrays; the per-chunk pipeline; the chain
+``chunk``      a chunk of scenes as flat per-agent arrays; the per-chunk pipeline, with the
+               speed, acceleration and turn filters inline; the oscillation rule; the chain
 ``ops``        vectorised helpers: windowed means, runs, group reductions, distances, hashing
 ``lanes``      LaneKeep / LaneChange*: nearest lanes per step, the lane graph, lane relations
 ``follow``     agent pairs and Follow
-``paths``      Yield's paths: lanes under an agent, chains along the graph, block-culled tests
+``paths``      paths for Yield (lanes under an agent, chains along the graph, extensions) and
+               the block-culled path tests that Follow uses too
 ``yielding``   Yield
 =============  ===============================================================================
 
@@ -112,9 +114,12 @@ Adding a filter: it reads the chunk's flat arrays (:class:`chunk._Chunk`) in
 :func:`chunk._annotate_chunk`, and either labels every step (an ``[agents, steps]`` array
 of token codes, turned into segments by ``add_runs`` there) or, for a word about another
 agent, returns segments ``(agent, start, end, token code, other agent's index in its
-scene)`` in window steps, as :func:`follow._follow` and :func:`yielding._yield` do. A new
-word also needs its code in :data:`config.SEGMENT_TOKENS` and its place in
-:data:`nlcap.vocab.base.SYNTHETIC_WORDS`.
+scene)`` in window steps, as :func:`follow._follow` and :func:`yielding._yield` do. A pair
+filter joins the ``(_follow, _yield)`` tuple there. A new word also needs: its code in
+:data:`config.SEGMENT_TOKENS` and its place in :data:`nlcap.vocab.base.SYNTHETIC_WORDS`;
+its family in :data:`config.FAMILIES` (otherwise ``chain="families"`` counts it with the
+speed words); its opposite in :data:`config.OPPOSITES` if it has one (the oscillation
+rule); and its thresholds in :class:`config.SyntheticConfig`, in SI units.
 """
 
 from .api import (

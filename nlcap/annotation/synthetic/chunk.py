@@ -15,7 +15,7 @@ from .lanes import _lanes
 from .ops import _mix64, _runs, _scene_key, _smooth, _speed_classes, _window_label, _wrap_deg
 from .yielding import _yield
 
-if TYPE_CHECKING:  # annotations only (no import cycle at run time)
+if TYPE_CHECKING:  # names used in annotations only
     from .config import SyntheticConfig
 
 

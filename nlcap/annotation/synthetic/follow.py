@@ -10,7 +10,7 @@ from .config import TOK, window_steps
 from .ops import _cross_groups, _runs, _unique, _wrap_deg
 from .paths import _near_path, _seg_blocks
 
-if TYPE_CHECKING:  # annotations only (no import cycle at run time)
+if TYPE_CHECKING:  # names used in annotations only
     from .chunk import _Chunk
     from .config import SyntheticConfig
 

@@ -15,7 +15,7 @@ from .ops import (
     _unique,
 )
 
-if TYPE_CHECKING:  # annotations only (no import cycle at run time)
+if TYPE_CHECKING:  # names used in annotations only
     from .chunk import _Chunk
     from .config import SyntheticConfig
 

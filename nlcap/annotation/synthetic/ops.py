@@ -13,7 +13,7 @@ import numpy as np
 from ...scene import Scene
 from .config import TOK
 
-if TYPE_CHECKING:  # annotations only (no import cycle at run time)
+if TYPE_CHECKING:  # names used in annotations only
     from .config import SyntheticConfig
 
 

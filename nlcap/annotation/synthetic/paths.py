@@ -11,7 +11,7 @@ import numpy as np
 from .lanes import _expand
 from .ops import _cross_groups, _point_seg
 
-if TYPE_CHECKING:  # annotations only (no import cycle at run time)
+if TYPE_CHECKING:  # names used in annotations only
     from .chunk import _Chunk
     from .config import SyntheticConfig
 
