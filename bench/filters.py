@@ -118,7 +118,7 @@ def _speed_ref(scene, cfg: syn.SyntheticConfig):
     aok[:, :-1] &= ok[:, 1:]
     edge = syn.window_steps(cfg.edge_window, dt) if cfg.edge_window > 0 else None
     acc_lab = syn.ops._window_label(acc, aok, syn.window_steps(cfg.accel_window, dt), cfg.accel,
-                                cfg.accel_std, syn.TOK["SpeedUp"], syn.TOK["SlowDown"], edge)
+                                    cfg.accel_std, syn.TOK["SpeedUp"], syn.TOK["SlowDown"], edge)
     out = []
     for a in range(scene.n_agents):
         toks = {syn.SEGMENT_TOKENS[c] for c in classes[a, t0 + 1:].tolist() if c}

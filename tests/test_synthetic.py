@@ -389,13 +389,13 @@ def test_yield_extension_follows_the_lane_running_the_agents_way():
     ch = syn.chunk._Chunk([sc], SyntheticConfig())
     lane = syn.lanes._lanes(ch, SyntheticConfig(), np.ones(2, bool), np.zeros((2, T), np.float32))
     g = syn.paths._start_lanes(ch, SyntheticConfig(), lane, np.array([0]), np.array([T - 1]),
-                         np.zeros((2, T), np.float32))
+                               np.zeros((2, T), np.float32))
     assert g.tolist() == [1]
     g = syn.paths._start_lanes(ch, SyntheticConfig(), lane, np.array([0]), np.array([T - 1]),
-                         np.full((2, T), 180.0, np.float32))  # heading -x: D
+                               np.full((2, T), 180.0, np.float32))  # heading -x: D
     assert g.tolist() == [3]
     g = syn.paths._start_lanes(ch, SyntheticConfig(), lane, np.array([0]), np.array([T - 1]),
-                         np.full((2, T), 90.0, np.float32))  # across both: none
+                               np.full((2, T), 90.0, np.float32))  # across both: none
     assert g.tolist() == [-1]
 
 
@@ -1083,9 +1083,9 @@ def test_group_min_dist_is_the_min_over_all_pairs(monkeypatch, block_rows):
     big = np.float32(1e9)
     side_of = rng.random(len(gsize)) > 0.5
     D, Sd = syn.ops._group_min_dist(px, py, sa, sb, take, valid, big, gstart, gsize,
-                                side_of=side_of)
+                                    side_of=side_of)
     dd = syn.ops._point_dist_rows(px, py, sa[:, 0], sa[:, 1], sb[:, 0], sb[:, 1], take=take,
-                              valid=valid, fill=big)
+                                  valid=valid, fill=big)
     assert np.array_equal(D, np.minimum.reduceat(dd, gstart, axis=0))
     ex, ey = (sb - sa)[:, 0:1], (sb - sa)[:, 1:2]
     side = ex * (py[take] - sa[:, 1:2]) - ey * (px[take] - sa[:, 0:1])
@@ -1123,6 +1123,6 @@ def test_candidate_segments_equal_the_all_pairs_box_test():
           & (sbox[3][ri] >= abox[2][li]) & (sbox[2][ri] <= abox[3][li]))
     want_l, want_r = li[ok], ri[ok]
     got_l, got_r = syn.ops._candidate_segments(agent_scene, abox, lane_scene, npts, pts, sbox,
-                                           n_scenes)
+                                               n_scenes)
     assert len(want_l) > 20  # the boxes do meet
     assert np.array_equal(got_l, want_l) and np.array_equal(got_r, want_r)
